@@ -1,0 +1,42 @@
+# angtri: `make reconstruct` runs the main job on the bundled fixtures,
+# `make test` runs the tests; both set up .venv first.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+OUT ?= out
+
+.PHONY: install test reconstruct bench fixtures clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing libusb-1.0-0 (needed by Open3D)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	  else \
+	    echo "Open3D needs libusb-1.0-0: run 'sudo apt-get install -y libusb-1.0-0', then make again"; exit 1; \
+	  fi; \
+	fi
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	@touch $@
+
+test: install
+	$(BIN)/python -m pytest -q
+
+reconstruct: install
+	$(BIN)/angtri retriangulate data_fixtures/pinhole_model -o $(OUT)/pinhole --overwrite
+	$(BIN)/angtri retriangulate data_fixtures/fisheye_model -o $(OUT)/fisheye --overwrite
+	@echo "outputs: $(OUT)/pinhole $(OUT)/fisheye (points.ply, sparse/, report.json, report.html)"
+
+bench: install
+	$(BIN)/python benchmarks/bench_kernels.py
+
+fixtures: install
+	$(BIN)/python data_fixtures/make_fixtures.py
+
+clean:
+	rm -rf $(VENV) $(OUT) *.egg-info

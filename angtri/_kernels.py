@@ -1,0 +1,285 @@
+"""Compiled two-view kernels (numba). Internal: use `angtri.triangulate`.
+
+Every kernel takes rays f0 (N,3) in camera 0 and f1 (N,3) in camera 1, R
+(K,3,3) and t (L,3) with K, L in {1, N} (x1 = R x0 + t), the thresholds
+`th` = (cos, sin) of the max error and (cos, sin) of the min parallax, and
+fills points (N,3) in camera 1's frame and status (N,) int8: one pass per
+point, discard rules included.
+
+Speed notes (the loop is bound by divisions and square roots, not memory):
+- Rays are never normalised: every test below is written so that it is
+  invariant to the rays' lengths.
+- Angles are not evaluated here. Each angle is written as the pair
+  (|a x b|^2, a . b) into (yy_e, x_e) (N,2) for the errors and (yy_p, x_p)
+  (N,) for the parallax; the caller takes one vectorised sqrt and arctan2.
+  Thresholds are tested on the pairs (`_above`).
+"""
+import math
+
+import numpy as np
+from numba import njit, prange
+
+OK, BEHIND, LARGE_ERROR, LOW_PARALLAX, DEGENERATE = 0, 1, 2, 3, 4
+# Corrected rays closer to parallel than this (sin of their angle) have no
+# meaningful finite intersection in float64.
+_SIN_PARALLEL = 1e-12
+_NAN = np.nan
+_INLINE = dict(inline="always", cache=True, error_model="numpy",
+               fastmath={"contract", "arcp", "nsz"})
+
+
+@njit(**_INLINE)
+def _load(f0, f1, R, t, i):
+    """m0 = R f0, m1 = f1 and t of point i, all in camera 1's frame."""
+    j = np.intp(i)  # prange's index may be unsigned; keep index math signed
+    r = j if R.shape[0] > 1 else 0
+    k = j if t.shape[0] > 1 else 0
+    a0, a1, a2 = f0[j, 0], f0[j, 1], f0[j, 2]
+    return (R[r, 0, 0] * a0 + R[r, 0, 1] * a1 + R[r, 0, 2] * a2,
+            R[r, 1, 0] * a0 + R[r, 1, 1] * a1 + R[r, 1, 2] * a2,
+            R[r, 2, 0] * a0 + R[r, 2, 1] * a1 + R[r, 2, 2] * a2,
+            f1[j, 0], f1[j, 1], f1[j, 2], t[k, 0], t[k, 1], t[k, 2])
+
+
+@njit(**_INLINE)
+def _cross(a0, a1, a2, b0, b1, b2):
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@njit(**_INLINE)
+def _dot(a0, a1, a2, b0, b1, b2):
+    return a0 * b0 + a1 * b1 + a2 * b2
+
+
+@njit(**_INLINE)
+def _angle_pair(a0, a1, a2, b0, b1, b2):
+    """(|a x b|^2, a . b): the angle between a and b is atan2(sqrt(.), .)."""
+    c0, c1, c2 = _cross(a0, a1, a2, b0, b1, b2)
+    return c0 * c0 + c1 * c1 + c2 * c2, _dot(a0, a1, a2, b0, b1, b2)
+
+
+@njit(**_INLINE)
+def _above(yy, x, c, s):
+    """atan2(sqrt(yy), x) > eps, given c = cos(eps), s = sin(eps), eps in [0, pi].
+
+    The angle exceeds eps iff y c - x s > 0 with y = sqrt(yy) >= 0; both sides
+    are compared squared, by sign, to keep the square root out of the loop.
+    """
+    b = x * s
+    if c >= 0.0:
+        return b < 0.0 or yy * c * c > b * b
+    return b < 0.0 and yy * c * c < b * b
+
+
+@njit(**_INLINE)
+def _project2(m00, m01, m02, m10, m11, m12, n0, n1, n2):
+    """Both rays minus their components along n (n need not be unit)."""
+    w = 1.0 / _dot(n0, n1, n2, n0, n1, n2)
+    s = _dot(m00, m01, m02, n0, n1, n2) * w
+    q = _dot(m10, m11, m12, n0, n1, n2) * w
+    return (m00 - s * n0, m01 - s * n1, m02 - s * n2,
+            m10 - q * n0, m11 - q * n1, m12 - q * n2)
+
+
+@njit(**_INLINE)
+def _put(out_x, out_s, i, x0, x1, x2, st):
+    out_s[i] = st
+    out_x[i, 0] = x0
+    out_x[i, 1] = x1
+    out_x[i, 2] = x2
+
+
+@njit(**_INLINE)
+def _classify(i, x0, x1, x2, lam0, lam1, e0, e1, par, th, out_x, out_s):
+    """Status by precedence, from the depths and the angle pairs."""
+    ce, se, cp, sp = th
+    if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)):
+        _put(out_x, out_s, i, _NAN, _NAN, _NAN, DEGENERATE)
+    elif lam0 <= 0.0 or lam1 <= 0.0:
+        _put(out_x, out_s, i, x0, x1, x2, BEHIND)
+    elif _above(e0[0], e0[1], ce, se) or _above(e1[0], e1[1], ce, se):
+        _put(out_x, out_s, i, x0, x1, x2, LARGE_ERROR)
+    elif not _above(par[0], par[1], cp, sp):
+        _put(out_x, out_s, i, x0, x1, x2, LOW_PARALLAX)
+    else:
+        _put(out_x, out_s, i, x0, x1, x2, OK)
+
+
+@njit(**_INLINE)
+def _store(i, e0, e1, par, yy_e, x_e, yy_p, x_p):
+    yy_e[i, 0], x_e[i, 0] = e0
+    yy_e[i, 1], x_e[i, 1] = e1
+    yy_p[i], x_p[i] = par
+
+
+@njit(**_INLINE)
+def _finish(i, m, c, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
+    """Intersect the corrected rays c = (m0', m1') and apply the discard rules.
+
+    Errors are the angles between observed and corrected rays, the parallax
+    the angle between the corrected rays; the point is t + lam0 m0' (eq. 11).
+    """
+    m00, m01, m02, m10, m11, m12, t0, t1, t2 = m
+    c00, c01, c02, c10, c11, c12 = c
+    e0 = _angle_pair(m00, m01, m02, c00, c01, c02)
+    e1 = _angle_pair(m10, m11, m12, c10, c11, c12)
+    z0, z1, z2 = _cross(c10, c11, c12, c00, c01, c02)
+    zz = z0 * z0 + z1 * z1 + z2 * z2
+    par = (zz, _dot(c00, c01, c02, c10, c11, c12))
+    _store(i, e0, e1, par, yy_e, x_e, yy_p, x_p)
+    n0 = _dot(c00, c01, c02, c00, c01, c02)
+    n1 = _dot(c10, c11, c12, c10, c11, c12)
+    if not (zz > _SIN_PARALLEL * _SIN_PARALLEL * n0 * n1):  # also catches NaN
+        _put(out_x, out_s, i, _NAN, _NAN, _NAN, DEGENERATE)
+        return
+    w = 1.0 / zz
+    u0, u1, u2 = _cross(t0, t1, t2, c10, c11, c12)
+    v0, v1, v2 = _cross(t0, t1, t2, c00, c01, c02)
+    lam0 = _dot(z0, z1, z2, u0, u1, u2) * w
+    lam1 = _dot(z0, z1, z2, v0, v1, v2) * w
+    _classify(i, t0 + lam0 * c00, t1 + lam0 * c01, t2 + lam0 * c02,
+              lam0, lam1, e0, e1, par, th, out_x, out_s)
+
+
+# --- ray corrections: (m0, m1, t) -> (m0', m1') on one epipolar plane ------
+
+@njit(**_INLINE)
+def _correct_l1(m):
+    """Lemma 2: move only the ray that needs the smaller pivot.
+
+    |m0^ x t| <= |m1^ x t| is tested as |m0 x t|^2 |m1|^2 <= |m1 x t|^2 |m0|^2.
+    """
+    m00, m01, m02, m10, m11, m12, t0, t1, t2 = m
+    a0, a1, a2 = _cross(m00, m01, m02, t0, t1, t2)
+    b0, b1, b2 = _cross(m10, m11, m12, t0, t1, t2)
+    aa = _dot(a0, a1, a2, a0, a1, a2) * _dot(m10, m11, m12, m10, m11, m12)
+    bb = _dot(b0, b1, b2, b0, b1, b2) * _dot(m00, m01, m02, m00, m01, m02)
+    if aa <= bb:  # project m0 onto the plane of m1 and t (normal b)
+        s = _dot(m00, m01, m02, b0, b1, b2) / _dot(b0, b1, b2, b0, b1, b2)
+        return m00 - s * b0, m01 - s * b1, m02 - s * b2, m10, m11, m12
+    s = _dot(m10, m11, m12, a0, a1, a2) / _dot(a0, a1, a2, a0, a1, a2)
+    return m00, m01, m02, m10 - s * a0, m11 - s * a1, m12 - s * a2
+
+
+@njit(**_INLINE)
+def _correct_linf(m):
+    """Lemma 4: the plane at equal angle to both rays, the better of two.
+
+    m0^ +- m1^ is taken as m0 |m1| +- m1 |m0| (the same directions).
+    """
+    m00, m01, m02, m10, m11, m12, t0, t1, t2 = m
+    r0 = math.sqrt(_dot(m00, m01, m02, m00, m01, m02))
+    r1 = math.sqrt(_dot(m10, m11, m12, m10, m11, m12))
+    p0, p1, p2 = m00 * r1, m01 * r1, m02 * r1
+    q0, q1, q2 = m10 * r0, m11 * r0, m12 * r0
+    a0, a1, a2 = _cross(p0 + q0, p1 + q1, p2 + q2, t0, t1, t2)
+    b0, b1, b2 = _cross(p0 - q0, p1 - q1, p2 - q2, t0, t1, t2)
+    if _dot(a0, a1, a2, a0, a1, a2) < _dot(b0, b1, b2, b0, b1, b2):
+        a0, a1, a2 = b0, b1, b2
+    return _project2(m00, m01, m02, m10, m11, m12, a0, a1, a2)
+
+
+@njit(**_INLINE)
+def _correct_l2(m):
+    """Lemma 3 without the SVD.
+
+    The unit normal n perpendicular to t that minimises (n.m0^)^2 + (n.m1^)^2
+    is the eigenvector of the smallest eigenvalue of the 2x2 matrix
+    M = sum_i p_i p_i^T / |m_i|^2, p_i = m_i in a basis (a, b) of the plane
+    normal to t: exact also at zero residual, where the paper's SVD form is
+    ambiguous. a = t x e_k (e_k the axis where |t| is smallest) and
+    b = t x a / |t| have equal lengths, so M is only scaled, which leaves its
+    eigenvectors as they are.
+    """
+    m00, m01, m02, m10, m11, m12, t0, t1, t2 = m
+    x, y, z = abs(t0), abs(t1), abs(t2)
+    if x <= y and x <= z:
+        a0, a1, a2 = 0.0, t2, -t1
+    elif y <= z:
+        a0, a1, a2 = -t2, 0.0, t0
+    else:
+        a0, a1, a2 = t1, -t0, 0.0
+    b0, b1, b2 = _cross(t0, t1, t2, a0, a1, a2)
+    w = 1.0 / math.sqrt(_dot(t0, t1, t2, t0, t1, t2))
+    b0, b1, b2 = b0 * w, b1 * w, b2 * w
+    w0 = 1.0 / _dot(m00, m01, m02, m00, m01, m02)
+    w1 = 1.0 / _dot(m10, m11, m12, m10, m11, m12)
+    p0, q0 = _dot(a0, a1, a2, m00, m01, m02), _dot(b0, b1, b2, m00, m01, m02)
+    p1, q1 = _dot(a0, a1, a2, m10, m11, m12), _dot(b0, b1, b2, m10, m11, m12)
+    A = p0 * p0 * w0 + p1 * p1 * w1
+    B = p0 * q0 * w0 + p1 * q1 * w1
+    C = q0 * q0 * w0 + q1 * q1 * w1
+    h = math.sqrt(0.25 * (A - C) * (A - C) + B * B)
+    # Eigenvector of the smallest eigenvalue, in the form free of cancellation.
+    if A >= C:
+        u, v = B, -0.5 * (A - C) - h
+    else:
+        u, v = -0.5 * (C - A) - h, B
+    if u == 0.0 and v == 0.0:  # M isotropic: every plane is optimal
+        u = 1.0
+    return _project2(m00, m01, m02, m10, m11, m12,
+                     u * a0 + v * b0, u * a1 + v * b1, u * a2 + v * b2)
+
+
+@njit(**_INLINE)
+def _finish_midpoint(i, m, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
+    """Midpoint of the closest points of the two observed rays (eqs. 5, 6)."""
+    m00, m01, m02, m10, m11, m12, t0, t1, t2 = m
+    z0, z1, z2 = _cross(m10, m11, m12, m00, m01, m02)
+    zz = z0 * z0 + z1 * z1 + z2 * z2
+    w = 1.0 / zz
+    u0, u1, u2 = _cross(t0, t1, t2, m10, m11, m12)
+    v0, v1, v2 = _cross(t0, t1, t2, m00, m01, m02)
+    lam0 = _dot(z0, z1, z2, u0, u1, u2) * w
+    lam1 = _dot(z0, z1, z2, v0, v1, v2) * w
+    x0 = 0.5 * (t0 + lam0 * m00 + lam1 * m10)
+    x1 = 0.5 * (t1 + lam0 * m01 + lam1 * m11)
+    x2 = 0.5 * (t2 + lam0 * m02 + lam1 * m12)
+    e0 = _angle_pair(m00, m01, m02, x0 - t0, x1 - t1, x2 - t2)
+    e1 = _angle_pair(m10, m11, m12, x0, x1, x2)
+    par = _angle_pair(x0 - t0, x1 - t1, x2 - t2, x0, x1, x2)
+    _store(i, e0, e1, par, yy_e, x_e, yy_p, x_p)
+    n0 = _dot(m00, m01, m02, m00, m01, m02)
+    n1 = _dot(m10, m11, m12, m10, m11, m12)
+    if not (zz > _SIN_PARALLEL * _SIN_PARALLEL * n0 * n1):  # also catches NaN
+        _put(out_x, out_s, i, _NAN, _NAN, _NAN, DEGENERATE)
+        return
+    _classify(i, x0, x1, x2, lam0, lam1, e0, e1, par, th, out_x, out_s)
+
+
+# --- one compiled pass per method ------------------------------------------
+
+_OPTS = dict(parallel=True, cache=True, error_model="numpy", nogil=True,
+             fastmath={"contract", "arcp", "nsz"})
+
+
+@njit(**_OPTS)
+def kernel_midpoint(f0, f1, R, t, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
+    for i in prange(f0.shape[0]):
+        _finish_midpoint(i, _load(f0, f1, R, t, i), th,
+                         out_x, out_s, yy_e, x_e, yy_p, x_p)
+
+
+@njit(**_OPTS)
+def kernel_l1(f0, f1, R, t, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
+    for i in prange(f0.shape[0]):
+        m = _load(f0, f1, R, t, i)
+        _finish(i, m, _correct_l1(m), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+
+
+@njit(**_OPTS)
+def kernel_l2(f0, f1, R, t, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
+    for i in prange(f0.shape[0]):
+        m = _load(f0, f1, R, t, i)
+        _finish(i, m, _correct_l2(m), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+
+
+@njit(**_OPTS)
+def kernel_linf(f0, f1, R, t, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
+    for i in prange(f0.shape[0]):
+        m = _load(f0, f1, R, t, i)
+        _finish(i, m, _correct_linf(m), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+
+
+KERNELS = {"midpoint": kernel_midpoint, "l1": kernel_l1, "l2": kernel_l2,
+           "linf": kernel_linf}

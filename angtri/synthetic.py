@@ -1,0 +1,95 @@
+"""Synthetic two-view problems: the paper's protocol (Sec. 9) and wide-angle cases.
+
+Used by the tests and by `angtri evaluate`. All poses are cam_from_world
+(x_cam = R x_world + t); pixels come from a pinhole K with f = 512 and a
+1024 x 1024 image unless said otherwise.
+"""
+import numpy as np
+
+F, SIZE = 512.0, 1024
+K = np.array([[F, 0.0, SIZE / 2], [0.0, F, SIZE / 2], [0.0, 0.0, 1.0]])
+CONFIGS = ("orbital", "lateral", "forward")
+
+
+def look_at(centre, target, up=(0.0, 1.0, 0.0)):
+    """cam_from_world (R, t) of a camera at `centre` looking at `target`."""
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(up, z)
+    if np.linalg.norm(x) < 1e-9:  # looking along `up`
+        x = np.cross((1.0, 0.0, 0.0), z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return R, -R @ centre
+
+
+def rotation(axis_angle):
+    """Rotation matrix of an axis-angle vector (Rodrigues)."""
+    v = np.asarray(axis_angle, float)
+    a = np.linalg.norm(v)
+    if a == 0.0:
+        return np.eye(3)
+    k = v / a
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
+
+
+def random_rotation(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def camera_pair(config, d, rng, jitter=0.01):
+    """Two cam_from_world poses of the paper's configurations, jittered by
+    U(0, jitter) on each rotation angle (radians) and centre coordinate."""
+    target = np.array([0.0, 0.0, d])
+    if config == "orbital":
+        centres, targets = [(-0.5, 0, 0), (0.5, 0, 0)], [target, target]
+    elif config == "lateral":
+        centres = [(-0.5, 0, 0), (0.5, 0, 0)]
+        targets = [np.add(c, (0, 0, 1)) for c in centres]
+    elif config == "forward":
+        centres = [(0, 0, -0.5), (0, 0, 0.5)]
+        targets = [np.add(c, (0, 0, 1)) for c in centres]
+    else:
+        raise ValueError(f"unknown configuration {config!r}")
+    poses = []
+    for c, g in zip(centres, targets):
+        c = np.asarray(c, float) + rng.uniform(0, jitter, 3)
+        R, _ = look_at(c, g)
+        R = rotation(rng.uniform(0, jitter, 3)) @ R
+        poses.append((R, -R @ c))
+    return poses
+
+
+def paper_problem(config, n, d, sigma, rng):
+    """n points of a cloud N((0,0,d), (d/4)^2) seen by a camera pair with
+    Gaussian pixel noise sigma. Returns dict with world points X, poses,
+    noisy pixels u0, u1 and the corresponding rays f0, f1 = K^-1 [u; 1]."""
+    X = rng.normal(0.0, d / 4, (n, 3)) + (0.0, 0.0, d)
+    poses = camera_pair(config, d, rng)
+    out = {"X": X, "poses": poses}
+    for k, (R, t) in enumerate(poses):
+        xc = X @ R.T + t
+        u = xc[:, :2] / xc[:, 2:] * F + SIZE / 2 + rng.normal(0, sigma, (n, 2))
+        out[f"u{k}"] = u
+        out[f"f{k}"] = np.column_stack([(u - SIZE / 2) / F, np.ones(n)])
+    return out
+
+
+def random_directions(n, rng):
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def perturb(rays, sigma, rng):
+    """Rotate each unit ray by a random angle ~ |N(0, sigma)| about a random
+    axis normal to it."""
+    axis = np.cross(rays, random_directions(len(rays), rng))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    a = rng.normal(0.0, sigma, (len(rays), 1))
+    return np.cos(a) * rays + np.sin(a) * axis
