@@ -1,0 +1,123 @@
+"""Observations of a COLMAP model as unit bearing rays, and the poses behind them.
+
+`Observations` is the flat, array form of every track in a
+`pycolmap.Reconstruction` (CSR: track k owns rows ptr[k]:ptr[k+1]); rays come
+from `pycolmap.Camera.cam_ray_from_img`, so every COLMAP camera model works,
+back-facing rays of fisheye and 360-degree cameras included.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+
+@dataclass
+class Observations:
+    point_ids: np.ndarray   # (T,) original point3D ids
+    ptr: np.ndarray         # (T+1,) int64 CSR offsets into the rows below
+    image_ids: np.ndarray   # (M,) image id of each observation
+    point2D_idx: np.ndarray  # (M,)
+    xy: np.ndarray          # (M, 2) pixels
+    rays: np.ndarray        # (M, 3) unit rays in the camera frame
+    R: np.ndarray           # (M, 3, 3) cam_from_world rotation of the image
+    t: np.ndarray           # (M, 3) cam_from_world translation
+    dirs: np.ndarray        # (M, 3) rays in the world frame
+    centres: np.ndarray     # (M, 3) camera centres in the world frame
+
+    @property
+    def track_lengths(self):
+        return np.diff(self.ptr)
+
+
+def pose_arrays(rigid):
+    """(R (3,3), t (3,)) of a pycolmap.Rigid3d."""
+    return np.asarray(rigid.rotation.matrix()), np.asarray(rigid.translation)
+
+
+def observations(rec: pycolmap.Reconstruction) -> Observations:
+    """Every observation of every 3D point of `rec`, grouped by track."""
+    point_ids = np.array(sorted(rec.points3D), dtype=np.int64)
+    lengths = np.empty(len(point_ids), np.int64)
+    image_ids, p2d = [], []
+    for k, pid in enumerate(point_ids):
+        els = rec.points3D[pid].track.elements
+        lengths[k] = len(els)
+        image_ids.extend(e.image_id for e in els)
+        p2d.extend(e.point2D_idx for e in els)
+    image_ids = np.array(image_ids, dtype=np.int64)
+    p2d = np.array(p2d, dtype=np.int64)
+    m = len(image_ids)
+    xy, rays = np.empty((m, 2)), np.empty((m, 3))
+    R, t = np.empty((m, 3, 3)), np.empty((m, 3))
+    for iid in np.unique(image_ids):
+        rows = np.flatnonzero(image_ids == iid)
+        img = rec.images[int(iid)]
+        pts = img.points2D
+        xy[rows] = np.array([pts[int(j)].xy for j in p2d[rows]]).reshape(-1, 2)
+        rays[rows] = rec.cameras[img.camera_id].cam_ray_from_img(xy[rows])
+        R[rows], t[rows] = pose_arrays(img.cam_from_world())
+    dirs = np.einsum("mji,mj->mi", R, rays)           # R^T ray
+    centres = -np.einsum("mji,mj->mi", R, t)          # -R^T t
+    ptr = np.concatenate([[0], np.cumsum(lengths)])
+    return Observations(point_ids, ptr, image_ids, p2d, xy, rays, R, t, dirs, centres)
+
+
+def reprojection_errors(rec, obs: Observations, points, track_of=None):
+    """Pixel distance between each observation and its track's point projected
+    by that image's camera model (NaN where the point does not project).
+
+    points (T, 3) world; track_of (M,) maps rows to points (default: CSR).
+    """
+    if track_of is None:
+        track_of = np.repeat(np.arange(len(obs.ptr) - 1), obs.track_lengths)
+    X = points[track_of]
+    xc = np.einsum("mij,mj->mi", obs.R, X) + obs.t
+    err = np.full(len(X), np.nan)
+    for iid in np.unique(obs.image_ids):
+        rows = np.flatnonzero(obs.image_ids == iid)
+        cam = rec.cameras[rec.images[int(iid)].camera_id]
+        ok = np.isfinite(xc[rows]).all(1)
+        if ok.any():
+            uv = np.asarray(cam.img_from_cam(xc[rows[ok]], check_cheirality=True))
+            err[rows[ok]] = np.linalg.norm(uv - obs.xy[rows[ok]], axis=1)
+    return err
+
+
+def pixel_metric(rec, obs: Observations, step=1e-6):
+    """(M, 3, 3) metric Q per observation: for a world point X seen from the
+    observation's centre c along its world ray d, (X-c)^T Q (X-c) / (d.(X-c))^2
+    is, to first order, its squared reprojection error in pixels.
+
+    Q = G^T G with G = J E^T: E (3x2) an orthonormal basis normal to d, J the
+    2x2 Jacobian of the camera model's projection with respect to the
+    gnomonic coordinates of the ray in that basis (finite differences through
+    `Camera.img_from_cam`, so any COLMAP model works). Where the projection
+    has no finite Jacobian (e.g. an equirectangular pole), Q falls back to
+    s^2 (I - d d^T) with s the image's median pixel scale.
+    """
+    r = obs.rays
+    helper = np.where(np.abs(r[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
+    e1 = np.cross(r, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(r, e1)
+    J = np.full((len(r), 2, 2), np.nan)
+    for iid in np.unique(obs.image_ids):
+        rows = np.flatnonzero(obs.image_ids == iid)
+        cam = rec.cameras[rec.images[int(iid)].camera_id]
+        u0 = np.asarray(cam.img_from_cam(r[rows], check_cheirality=False))
+        for a, e in enumerate((e1, e2)):
+            u = np.asarray(cam.img_from_cam(r[rows] + step * e[rows], check_cheirality=False))
+            J[rows, :, a] = (u - u0) / step
+    E = np.stack([np.einsum("mji,mj->mi", obs.R, e) for e in (e1, e2)], axis=2)  # world
+    G = J @ np.swapaxes(E, 1, 2)
+    Q = np.swapaxes(G, 1, 2) @ G
+    bad = ~np.isfinite(Q).all(axis=(1, 2))
+    if bad.any():
+        scale2 = np.abs(np.linalg.det(np.where(np.isfinite(J), J, np.nan)))
+        for iid in np.unique(obs.image_ids[bad]):
+            rows = obs.image_ids == iid
+            s2 = np.nanmedian(scale2[rows]) if np.isfinite(scale2[rows]).any() else 1.0
+            sel = rows & bad
+            d = obs.dirs[sel]
+            Q[sel] = s2 * (np.eye(3) - d[:, :, None] * d[:, None, :])
+    return Q

@@ -1,0 +1,107 @@
+"""angtri command line: argument parsing, progress and error messages only."""
+import argparse
+import sys
+
+from .. import __version__
+
+
+def _positive_deg(s):
+    v = float(s)
+    if not (0 <= v <= 180):
+        raise argparse.ArgumentTypeError("must be between 0 and 180 degrees")
+    return v
+
+
+def _positive_int(s):
+    v = int(s)
+    if v < 1:
+        raise argparse.ArgumentTypeError("must be at least 1")
+    return v
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="angtri", description=(
+        "Closed-form optimal two-view triangulation on angular errors "
+        "(Lee & Civera, ICCV 2019) for COLMAP models and image pairs."))
+    p.add_argument("--version", action="version", version=f"angtri {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    r = sub.add_parser("retriangulate", help="retriangulate every track of a COLMAP model",
+                       description="Retriangulate every track of a COLMAP sparse model (binary or text) "
+                       "pairwise with the chosen method and the discard rules; write points.ply, an "
+                       "updated model in sparse/, report.json and report.html into --output.")
+    r.add_argument("model", metavar="MODEL_DIR", help="COLMAP model folder (cameras, images, points3D)")
+    r.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder (created whole, or not at all)")
+    r.add_argument("--method", choices=("l1", "l2", "linf", "midpoint"), default="l1",
+                   help="two-view method (default: l1)")
+    r.add_argument("--max-error", type=_positive_deg, default=2.0, metavar="DEG",
+                   help="max angular error of an observation, degrees (default: 2, as COLMAP)")
+    r.add_argument("--min-parallax", type=_positive_deg, default=1.5, metavar="DEG",
+                   help="min triangulation angle of a pair, degrees (default: 1.5, as COLMAP)")
+    r.add_argument("--max-pairs", type=_positive_int, default=10, metavar="N",
+                   help="two-view hypotheses per track, widest parallax first (default: 10)")
+    r.add_argument("--no-refine", action="store_true", help="keep the pure pairwise point (no multi-view refinement)")
+    r.add_argument("--images", metavar="DIR", help="image folder: colour points from the images")
+    r.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+    return p
+
+
+def _progress(quiet, total):
+    if quiet:
+        return None, lambda: None
+    from tqdm import tqdm
+    bar = tqdm(total=total, unit="stage", file=sys.stderr, leave=False,
+               bar_format="{desc:<20} {bar} {n_fmt}/{total_fmt} [{elapsed}]")
+
+    def step(stage):
+        if bar.desc:
+            bar.update(1)
+        bar.set_description_str(stage)
+    return step, bar.close
+
+
+def _summary(rep):
+    c = rep["counts"]
+    lines = [f"method {rep['method']}: kept {c['kept']} of {c['tracks']} tracks"
+             f" ({100 * c['kept'] / max(c['tracks'], 1):.1f}%)"]
+    if c["discarded"]:
+        lines.append("discarded: " + ", ".join(f"{k} {v}" for k, v in c["discarded"].items()))
+    for name, key in (("input", "input"), ("ours ", "ours")):
+        a, r = rep[key]["angular_error_deg"], rep[key]["reprojection_error_px"]
+        if a["mean"] is not None:
+            lines.append(f"{name} error: angular mean {a['mean']:.4f}° median {a['median']:.4f}°;"
+                         f" reprojection mean {r['mean']:.3f} px median {r['median']:.3f} px")
+    lines.append("time: " + ", ".join(f"{k} {v:.2f}s" for k, v in rep["timing_s"].items() if "." not in k))
+    return "\n".join(lines)
+
+
+def cmd_retriangulate(a):
+    from ..pipeline import run_retriangulate
+    step, close = _progress(a.quiet, 4)
+    try:
+        rep = run_retriangulate(a.model, a.output, a.method, a.max_error, a.min_parallax,
+                                a.max_pairs, not a.no_refine, a.images, a.overwrite, step)
+    finally:
+        close()
+    if not a.quiet:
+        print(_summary(rep))
+        print(f"wrote {a.output}/points.ply, sparse/, report.json, report.html")
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    try:
+        {"retriangulate": cmd_retriangulate}[args.command](args)
+    except KeyboardInterrupt:
+        print("angtri: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, RuntimeError) as e:  # ModelError is a ValueError
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        print(f"angtri: error: {msg}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
