@@ -2,13 +2,66 @@
 
 `Observations` is the flat, array form of every track in a
 `pycolmap.Reconstruction` (CSR: track k owns rows ptr[k]:ptr[k+1]); rays come
-from `pycolmap.Camera.cam_ray_from_img`, so every COLMAP camera model works,
+from `pycolmap.Camera.cam_ray_from_img` (and `cam_rays` below for the
+fisheye case pycolmap folds), so every COLMAP camera model works,
 back-facing rays of fisheye and 360-degree cameras included.
 """
 from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
+
+
+# pycolmap 4.2 folds fisheye rays beyond 90 degrees off-axis: its unprojection
+# of such pixels returns a ray within 60 degrees or so, and its projection of
+# a back-facing point lands on the wrong side of the image. For the
+# equidistant OPENCV_FISHEYE model (r = f theta (1 + k1 theta^2 + ...)) we
+# evaluate the model both ways here, so 180+ degree lenses work; every other
+# model goes through pycolmap.
+_OPENCV_FISHEYE = "OPENCV_FISHEYE"
+
+
+def _fisheye_rays(params, xy):
+    fx, fy, cx, cy, k1, k2, k3, k4 = params
+    a, b = (xy[:, 0] - cx) / fx, (xy[:, 1] - cy) / fy
+    theta_d = np.hypot(a, b)
+    th = theta_d.copy()
+    for _ in range(20):  # Newton on theta (1 + k1 t^2 + ...) = theta_d
+        t2 = th * th
+        f = th * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - theta_d
+        df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+        th = th - f / df
+    s = np.where(theta_d > 0, np.sin(th) / np.where(theta_d > 0, theta_d, 1), 1.0)
+    return np.column_stack([a * s, b * s, np.cos(th)])
+
+
+def _fisheye_project(params, xc):
+    fx, fy, cx, cy, k1, k2, k3, k4 = params
+    r = np.hypot(xc[:, 0], xc[:, 1])
+    th = np.arctan2(r, xc[:, 2])
+    t2 = th * th
+    theta_d = th * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+    s = np.where(r > 0, theta_d / np.where(r > 0, r, 1), 0.0)
+    uv = np.column_stack([fx * xc[:, 0] * s + cx, fy * xc[:, 1] * s + cy])
+    uv[~np.isfinite(xc).all(1)] = np.nan
+    return uv
+
+
+def cam_rays(cam, xy):
+    """(N, 3) unit rays in the camera frame of pixels xy (N, 2)."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    if cam.model_name == _OPENCV_FISHEYE:
+        return _fisheye_rays(np.asarray(cam.params), xy)
+    return np.asarray(cam.cam_ray_from_img(xy)).reshape(-1, 3)
+
+
+def project(cam, xc, check_cheirality=True):
+    """(N, 2) pixels of camera-frame points xc (N, 3); NaN where they do not
+    project (behind a perspective camera when check_cheirality)."""
+    xc = np.asarray(xc, dtype=np.float64).reshape(-1, 3)
+    if cam.model_name == _OPENCV_FISHEYE:
+        return _fisheye_project(np.asarray(cam.params), xc)
+    return np.asarray(cam.img_from_cam(xc, check_cheirality=check_cheirality)).reshape(-1, 2)
 
 
 @dataclass
@@ -54,7 +107,7 @@ def observations(rec: pycolmap.Reconstruction) -> Observations:
         img = rec.images[int(iid)]
         pts = img.points2D
         xy[rows] = np.array([pts[int(j)].xy for j in p2d[rows]]).reshape(-1, 2)
-        rays[rows] = rec.cameras[img.camera_id].cam_ray_from_img(xy[rows])
+        rays[rows] = cam_rays(rec.cameras[img.camera_id], xy[rows])
         R[rows], t[rows] = pose_arrays(img.cam_from_world())
     dirs = np.einsum("mji,mj->mi", R, rays)           # R^T ray
     centres = -np.einsum("mji,mj->mi", R, t)          # -R^T t
@@ -78,7 +131,7 @@ def reprojection_errors(rec, obs: Observations, points, track_of=None):
         cam = rec.cameras[rec.images[int(iid)].camera_id]
         ok = np.isfinite(xc[rows]).all(1)
         if ok.any():
-            uv = np.asarray(cam.img_from_cam(xc[rows[ok]], check_cheirality=True))
+            uv = project(cam, xc[rows[ok]])
             err[rows[ok]] = np.linalg.norm(uv - obs.xy[rows[ok]], axis=1)
     return err
 
@@ -104,9 +157,9 @@ def pixel_metric(rec, obs: Observations, step=1e-6):
     for iid in np.unique(obs.image_ids):
         rows = np.flatnonzero(obs.image_ids == iid)
         cam = rec.cameras[rec.images[int(iid)].camera_id]
-        u0 = np.asarray(cam.img_from_cam(r[rows], check_cheirality=False))
+        u0 = project(cam, r[rows], check_cheirality=False)
         for a, e in enumerate((e1, e2)):
-            u = np.asarray(cam.img_from_cam(r[rows] + step * e[rows], check_cheirality=False))
+            u = project(cam, r[rows] + step * e[rows], check_cheirality=False)
             J[rows, :, a] = (u - u0) / step
     E = np.stack([np.einsum("mji,mj->mi", obs.R, e) for e in (e1, e2)], axis=2)  # world
     G = J @ np.swapaxes(E, 1, 2)

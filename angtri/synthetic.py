@@ -93,3 +93,75 @@ def perturb(rays, sigma, rng):
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
     a = rng.normal(0.0, sigma, (len(rays), 1))
     return np.cos(a) * rays + np.sin(a) * axis
+
+
+# --- synthetic COLMAP models with ground truth ------------------------------
+
+MODEL_KINDS = {
+    # kind: (camera model, width, height, params, pixel noise sigma)
+    "pinhole": ("PINHOLE", 640, 480, [500.0, 500.0, 320.0, 240.0], 1.0),
+    "fisheye": ("OPENCV_FISHEYE", 640, 640, [180.0, 180.0, 320.0, 320.0, 0.0, 0.0, 0.0, 0.0], 0.5),
+    "equirect": ("EQUIRECTANGULAR", 1024, 512, [1024.0, 512.0], 0.5),
+}
+
+
+def _visible(cam, xc, kind):
+    """Pixels of camera-frame points and which of them the camera sees."""
+    from .cameras import project
+    uv = project(cam, xc, check_cheirality=False)
+    ok = np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) \
+        & (uv[:, 0] < cam.width) & (uv[:, 1] < cam.height)
+    if kind == "pinhole":
+        ok &= xc[:, 2] > 0
+    elif kind == "fisheye":  # up to 100 degrees off the optical axis (200-degree lens)
+        ok &= np.arctan2(np.linalg.norm(xc[:, :2], axis=1), xc[:, 2]) < np.radians(100)
+    return uv, ok
+
+
+def synthetic_model(kind, n_points=400, n_images=6, seed=0, point_noise=0.05):
+    """A `pycolmap.Reconstruction` of `kind` ('pinhole', 'fisheye' or
+    'equirect') with Gaussian pixel noise, and its ground-truth points.
+
+    Pinhole cameras stand on an arc looking at a cloud; fisheye and
+    equirectangular cameras stand inside a 'room' of points around them, so
+    many observations lie more than 90 degrees off the optical axis. The
+    model's own point positions are the truth plus N(0, point_noise^2) noise,
+    as a stand-in for an earlier reconstruction. Returns (rec, {point_id: xyz}).
+    """
+    import pycolmap
+    rng = np.random.default_rng(seed)
+    model, w, h, params, sigma = MODEL_KINDS[kind]
+    cam = pycolmap.Camera.create_from_model_name(1, model, 1.0, w, h)
+    cam.params = params
+    if kind == "pinhole":
+        X = rng.normal(0, 1.0, (n_points, 3)) + (0, 0, 6)
+        poses = [look_at(np.array([3 * np.sin(a), 0.3 * rng.normal(), 6 - 6 * np.cos(a)]), (0, 0, 6))
+                 for a in np.linspace(-0.5, 0.5, n_images)]
+    else:
+        X = random_directions(n_points, rng) * rng.uniform(3, 8, (n_points, 1))
+        poses = []
+        for _ in range(n_images):
+            c = rng.uniform(-0.6, 0.6, 3)
+            R = random_rotation(rng)
+            poses.append((R, -R @ c))
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(cam)
+    tracks = {k: [] for k in range(n_points)}
+    for i, (R, t) in enumerate(poses, start=1):
+        xc = X @ R.T + t
+        uv, ok = _visible(cam, xc, kind)
+        idx = np.flatnonzero(ok)
+        kp = uv[idx] + rng.normal(0, sigma, (len(idx), 2))
+        img = pycolmap.Image(name=f"{kind}_{i:03d}.png", keypoints=kp, camera_id=1, image_id=i)
+        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+        for j, k in enumerate(idx):
+            tracks[k].append((i, j))
+    gt = {}
+    for k, els in tracks.items():
+        if len(els) < 2:
+            continue
+        track = pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in els])
+        pid = rec.add_point3D(X[k] + rng.normal(0, point_noise, 3), track,
+                              np.array([200, 120, 40], np.uint8))
+        gt[pid] = X[k]
+    return rec, gt

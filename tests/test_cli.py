@@ -1,0 +1,119 @@
+"""`angtri retriangulate` end to end, as a user runs it."""
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import open3d as o3d
+import pycolmap
+import pytest
+import trimesh
+
+from conftest import FIXTURES
+
+
+def run(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "angtri.cli.main", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_help_lists_the_options():
+    p = run("retriangulate", "--help")
+    assert p.returncode == 0
+    for opt in ("--method", "--max-error", "--min-parallax", "--max-pairs", "--no-refine",
+                "--output", "--overwrite", "--images"):
+        assert opt in p.stdout
+
+
+@pytest.mark.parametrize("kind", ["pinhole", "fisheye", "equirect"])
+def test_retriangulate_writes_whole_outputs(tmp_path, kind):
+    out = tmp_path / "out"
+    p = run("retriangulate", FIXTURES / f"{kind}_model", "-o", out, "-q")
+    assert p.returncode == 0, p.stderr
+    rec_in = pycolmap.Reconstruction(str(FIXTURES / f"{kind}_model"))
+    rep = json.loads((out / "report.json").read_text())
+    for key in ("method", "options", "counts", "input", "ours", "timing_s"):
+        assert key in rep
+    for part in ("input", "ours"):
+        for metric in ("angular_error_deg", "reprojection_error_px"):
+            assert set(rep[part][metric]) >= {"mean", "median", "p90", "max"}
+    c = rep["counts"]
+    assert c["tracks"] == rec_in.num_points3D()
+    assert c["kept"] + sum(c["discarded"].values()) == c["tracks"]
+    # the refined points are much closer to the truth than the noisy input
+    assert rep["ours"]["reprojection_error_px"]["median"] < rep["input"]["reprojection_error_px"]["median"]
+
+    pcd = o3d.t.io.read_point_cloud(str(out / "points.ply"))
+    assert pcd.point.positions.shape[0] == c["kept"]
+    for field in ("error", "parallax", "n_inliers", "point3D_id", "colors"):
+        assert field in pcd.point
+    tm = trimesh.load(out / "points.ply")
+    np.testing.assert_allclose(tm.vertices, pcd.point.positions.numpy(), rtol=1e-12)
+
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    assert rec.num_points3D() == c["kept"]
+    assert rec.num_images() == rec_in.num_images()
+    ids = pcd.point.point3D_id.numpy().ravel()
+    assert set(ids) == set(rec.point3D_ids()) <= set(rec_in.point3D_ids())
+    gt = {int(l.split()[0]): np.array(l.split()[1:], float)
+          for l in (FIXTURES / f"{kind}_model" / "ground_truth.txt").read_text().splitlines()
+          if not l.startswith("#")}
+    err = [np.linalg.norm(rec.points3D[i].xyz - gt[i]) for i in rec.point3D_ids()]
+    assert np.median(err) < 0.1  # points 3-8 units away, 0.5-1 px noise
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 5
+
+
+def test_refuses_non_empty_output_and_overwrites_on_request(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    p = run("retriangulate", FIXTURES / "pinhole_model", "-o", out, "-q")
+    assert p.returncode != 0 and "overwrite" in p.stderr
+    assert (out / "keep.txt").exists()
+    p = run("retriangulate", FIXTURES / "pinhole_model", "-o", out, "-q", "--overwrite")
+    assert p.returncode == 0
+    assert not (out / "keep.txt").exists() and (out / "points.ply").exists()
+
+
+def _binary_copy(tmp_path):
+    d = tmp_path / "bin"
+    d.mkdir()
+    pycolmap.Reconstruction(str(FIXTURES / "pinhole_model")).write_binary(str(d))
+    return d
+
+
+def _bad_inputs(tmp_path):
+    cases = {"missing": tmp_path / "nope", "file": FIXTURES / "make_fixtures.py"}
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    cases["empty folder"] = empty
+    trunc = _binary_copy(tmp_path)
+    data = (trunc / "points3D.bin").read_bytes()
+    (trunc / "points3D.bin").write_bytes(data[: len(data) // 2])
+    cases["truncated points3D.bin"] = trunc
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(_binary_copy(tmp_path / "x") if False else trunc, corrupt)
+    (corrupt / "points3D.bin").write_bytes(b"\xff" * 64)
+    cases["corrupt points3D.bin"] = corrupt
+    garbage = tmp_path / "garbage"
+    shutil.copytree(FIXTURES / "pinhole_model", garbage)
+    (garbage / "images.txt").write_text("# header\n1 this is not a COLMAP image line\n")
+    cases["garbage text"] = garbage
+    nopoints = tmp_path / "nopoints"
+    shutil.copytree(FIXTURES / "pinhole_model", nopoints)
+    (nopoints / "points3D.txt").write_text("# no points\n")
+    cases["no points"] = nopoints
+    return cases
+
+
+def test_bad_input_fails_cleanly(tmp_path):
+    for name, path in _bad_inputs(tmp_path).items():
+        out = tmp_path / f"out-{name.replace(' ', '_')}"
+        p = run("retriangulate", path, "-o", out, "-q", timeout=60)
+        assert p.returncode != 0, name
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("angtri: error:"), (name, p.stderr)
+        assert "Traceback" not in p.stderr
+        assert not out.exists(), name

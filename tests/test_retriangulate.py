@@ -1,0 +1,127 @@
+"""retriangulate against pycolmap.estimate_triangulation and ground truth."""
+import math
+
+import numpy as np
+import pycolmap
+import pytest
+
+import angtri
+from angtri.cameras import observations, reprojection_errors
+from angtri.synthetic import synthetic_model
+from angtri.tracks import _hypotheses
+
+
+def colmap_baseline(rec, obs):
+    """pycolmap.estimate_triangulation track by track, COLMAP's defaults."""
+    opts = pycolmap.EstimateTriangulationOptions()
+    opts.min_tri_angle = math.radians(1.5)
+    opts.ransac.max_error = math.radians(2.0)
+    opts.ransac.random_seed = 0
+    cams = {i: rec.cameras[rec.images[i].camera_id] for i in rec.images}
+    poses = {i: rec.images[i].cam_from_world() for i in rec.images}
+    X = np.full((len(obs.point_ids), 3), np.nan)
+    for k in range(len(obs.point_ids)):
+        s, e = obs.ptr[k], obs.ptr[k + 1]
+        ids = obs.image_ids[s:e]
+        out = pycolmap.estimate_triangulation(obs.xy[s:e], [poses[i] for i in ids],
+                                              [cams[i] for i in ids], opts)
+        if out is not None:
+            X[k] = out["xyz"]
+    return X
+
+
+def test_lund_door_matches_or_beats_colmap(realdata):
+    rec = pycolmap.Reconstruction()
+    rec.read_text(str(realdata / "lund_door_colmap" / "colmap_ground_truth"))
+    obs = observations(rec)
+    ours = angtri.retriangulate(rec, "l1", observations=obs)
+    theirs = colmap_baseline(rec, obs)
+    kept_ours = ours.tracks.kept
+    kept_theirs = np.isfinite(theirs).all(1)
+    assert kept_ours.sum() >= 0.97 * kept_theirs.sum()
+    both = kept_ours & kept_theirs
+    rows = both[np.repeat(np.arange(len(both)), obs.track_lengths)]
+    e_ours = reprojection_errors(rec, obs, np.nan_to_num(ours.tracks.points))[rows]
+    e_theirs = reprojection_errors(rec, obs, np.nan_to_num(theirs))[rows]
+    assert np.isfinite(e_ours).all()
+    assert np.mean(e_ours) <= 1.02 * np.nanmean(e_theirs), (np.mean(e_ours), np.nanmean(e_theirs))
+    assert np.median(e_ours) <= np.nanmedian(e_theirs), (np.median(e_ours), np.nanmedian(e_theirs))
+
+
+# Pinhole with isotropic pixel noise: both are near maximum likelihood and
+# tie (each wins about half the points; medians within a few percent either
+# way across seeds), so the bound there allows 5%. Wide-angle cameras are
+# where angular errors pay: there ours must be strictly no worse.
+@pytest.mark.parametrize("kind,slack", [("pinhole", 1.05), ("fisheye", 1.0), ("equirect", 1.0)])
+def test_synthetic_3d_error_no_worse_than_colmap(kind, slack):
+    rec, gt = synthetic_model(kind, n_points=800, n_images=6, seed=3)
+    obs = observations(rec)
+    truth = np.array([gt[int(p)] for p in obs.point_ids])
+    ours = angtri.retriangulate(rec, observations=obs)
+    theirs = colmap_baseline(rec, obs)
+    kept_theirs = np.isfinite(theirs).all(1)
+    assert ours.tracks.kept.mean() >= kept_theirs.mean() > 0.85
+    both = ours.tracks.kept & kept_theirs
+    err_ours = np.linalg.norm(ours.tracks.points - truth, axis=1)[both]
+    err_theirs = np.linalg.norm(theirs - truth, axis=1)[both]
+    assert np.median(err_ours) <= slack * np.median(err_theirs)
+    assert np.mean(err_ours < err_theirs) >= 0.5
+    assert np.median(err_ours) < 0.1  # the scene spans several units
+    if kind != "pinhole":  # wide-angle cameras: inliers far off the optical axis
+        off_axis = np.degrees(np.arctan2(np.linalg.norm(obs.rays[:, :2], axis=1), obs.rays[:, 2]))
+        assert (off_axis[ours.tracks.inlier] > 90).sum() > 50
+
+
+def test_every_method_and_no_refine_run_and_agree_roughly():
+    rec, gt = synthetic_model("pinhole", n_points=200, seed=4)
+    obs = observations(rec)
+    truth = np.array([gt[int(p)] for p in obs.point_ids])
+    for method in angtri.METHODS:
+        for refine in (True, False):
+            r = angtri.retriangulate(rec, method, refine=refine, observations=obs)
+            err = np.linalg.norm(r.points - truth[r.tracks.kept], axis=1)
+            assert np.median(err) < 0.1, (method, refine)
+            assert (r.n_inliers >= 2).all()
+            assert (np.degrees(r.mean_error) <= 2.0).all()
+
+
+def test_refinement_lowers_reprojection_error():
+    rec, _ = synthetic_model("pinhole", n_points=200, seed=5)
+    obs = observations(rec)
+    a = angtri.retriangulate(rec, refine=False, observations=obs)
+    b = angtri.retriangulate(rec, refine=True, observations=obs)
+    ea = reprojection_errors(rec, obs, np.nan_to_num(a.tracks.points))[a.tracks.inlier]
+    eb = reprojection_errors(rec, obs, np.nan_to_num(b.tracks.points))[b.tracks.inlier]
+    # it minimises (first-order) squared reprojection error over the inliers
+    assert np.mean(eb ** 2) < 0.99 * np.mean(ea ** 2)
+
+
+def test_pair_cap_is_deterministic_and_spreads_observations():
+    rec, _ = synthetic_model("pinhole", n_points=50, n_images=8, seed=6)
+    obs = observations(rec)
+    a1, b1, t1 = _hypotheses(obs, 5)
+    a2, b2, t2 = _hypotheses(obs, 5)
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(b1, b2)
+    L = obs.track_lengths
+    np.testing.assert_array_equal(np.bincount(t1, minlength=len(L)), np.minimum(L * (L - 1) // 2, 5))
+    for k in np.flatnonzero(L == 8):  # 28 pairs -> 5; each observation in <= 2
+        sel = t1 == k
+        use = np.bincount(np.concatenate([a1[sel], b1[sel]]) - obs.ptr[k], minlength=8)
+        assert use.max() <= 2
+        # and they are the widest pairs among those that respect the cap
+        assert (a1[sel] != b1[sel]).all()
+
+
+def test_outlier_observation_is_rejected():
+    rec, gt = synthetic_model("pinhole", n_points=60, n_images=6, seed=7)
+    obs = observations(rec)
+    k = int(np.argmax(obs.track_lengths))
+    o = obs.ptr[k]
+    axis = np.cross(obs.rays[o], [0.0, 1.0, 0.0])
+    obs.rays[o] = angtri.synthetic.rotation(0.1 * axis / np.linalg.norm(axis)) @ obs.rays[o]  # 5.7 deg off
+    obs.dirs[o] = obs.R[o].T @ obs.rays[o]
+    r = angtri.retriangulate(rec, observations=obs)
+    assert r.tracks.kept[k]
+    assert not r.tracks.inlier[o]
+    assert np.linalg.norm(r.tracks.points[k] - gt[int(obs.point_ids[k])]) < 0.1
