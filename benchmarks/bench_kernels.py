@@ -1,0 +1,100 @@
+"""Kernel throughput on one thread, as ratios against baselines timed in the
+same process: a plain vectorised numpy midpoint (structure of arrays) and
+cv2.triangulatePoints. Also angtri.retriangulate against
+pycolmap.estimate_triangulation track by track on a synthetic model.
+Run: make bench"""
+import math
+import time
+
+import angtri  # noqa: F401  (system zlib before pycolmap)
+import cv2
+import numba
+import numpy as np
+import pycolmap
+
+from angtri import synthetic
+from angtri.cameras import observations
+
+PAPER = {"midpoint": 1.0, "l1": 0.71, "l2": 0.016, "linf": 0.33}  # Table 3, relative to midpoint
+
+
+def best_of(f, n=5):
+    best = math.inf
+    for _ in range(n):
+        t = time.perf_counter()
+        f()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def numpy_midpoint(a, b, R, t):
+    ax, ay, az = a
+    bx, by, bz = b
+    mx = R[0, 0] * ax + R[0, 1] * ay + R[0, 2] * az
+    my = R[1, 0] * ax + R[1, 1] * ay + R[1, 2] * az
+    mz = R[2, 0] * ax + R[2, 1] * ay + R[2, 2] * az
+    zx, zy, zz = by * mz - bz * my, bz * mx - bx * mz, bx * my - by * mx
+    n = zx * zx + zy * zy + zz * zz
+    ux, uy, uz = t[1] * bz - t[2] * by, t[2] * bx - t[0] * bz, t[0] * by - t[1] * bx
+    vx, vy, vz = t[1] * mz - t[2] * my, t[2] * mx - t[0] * mz, t[0] * my - t[1] * mx
+    l0 = (zx * ux + zy * uy + zz * uz) / n
+    l1 = (zx * vx + zy * vy + zz * vz) / n
+    return (0.5 * (t[0] + l0 * mx + l1 * bx), 0.5 * (t[1] + l0 * my + l1 * by),
+            0.5 * (t[2] + l0 * mz + l1 * bz))
+
+
+def kernels(n=2_000_000):
+    numba.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    p = synthetic.paper_problem("orbital", n, 4.0, 1.0, rng)
+    R, t = angtri.relative_pose(*p["poses"][0], *p["poses"][1])
+    f0, f1 = p["f0"], p["f1"]
+    soa0, soa1 = tuple(np.ascontiguousarray(f0.T)), tuple(np.ascontiguousarray(f1.T))
+    base = n / best_of(lambda: numpy_midpoint(soa0, soa1, R, t))
+    P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P1 = np.hstack([R, t[:, None]])
+    x0, x1 = np.ascontiguousarray(f0[:, :2].T), np.ascontiguousarray(f1[:, :2].T)
+    cv = n / best_of(lambda: cv2.triangulatePoints(P0, P1, x0, x1), 2)
+    print(f"one thread, N = {n:,}, thresholds on (2 deg, 1.5 deg)")
+    print(f"  numpy midpoint (SoA)     {base / 1e6:7.2f} M points/s")
+    print(f"  cv2.triangulatePoints    {cv / 1e6:7.2f} M points/s")
+    print(f"  {'method':<10}{'M pts/s':>9}{'x numpy mid':>13}{'x cv2':>8}{'rel. midpoint':>15}{'paper':>7}")
+    speeds = {}
+    for m in angtri.METHODS:
+        angtri.triangulate(f0[:10], f1[:10], R, t, m)  # load the compiled kernel
+        speeds[m] = n / best_of(lambda: angtri.triangulate(
+            f0, f1, R, t, m, max_error=math.radians(2), min_parallax=math.radians(1.5)))
+    for m, s in speeds.items():
+        print(f"  {m:<10}{s / 1e6:9.2f}{s / base:13.2f}{s / cv:8.2f}{s / speeds['midpoint']:15.3f}{PAPER[m]:7.3f}")
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    s_all = n / best_of(lambda: angtri.triangulate(f0, f1, R, t, "l1"), 3)
+    print(f"  l1 on {numba.config.NUMBA_NUM_THREADS} threads: {s_all / 1e6:.2f} M/s "
+          f"({s_all / speeds['l1']:.2f}x one thread)")
+
+
+def tracks(n_points=20_000, n_images=30):
+    rec, _ = synthetic.synthetic_model("pinhole", n_points=n_points, n_images=n_images, seed=0)
+    obs = observations(rec)
+    print(f"\nretriangulate: synthetic model, {n_images} images, {len(obs.point_ids):,} tracks, "
+          f"{len(obs.xy):,} observations")
+    angtri.retriangulate(rec, observations=obs)  # warm
+    ours = best_of(lambda: angtri.retriangulate(rec), 2)
+    opts = pycolmap.EstimateTriangulationOptions()
+    opts.min_tri_angle, opts.ransac.max_error = math.radians(1.5), math.radians(2.0)
+    cams = {i: rec.cameras[rec.images[i].camera_id] for i in rec.images}
+    poses = {i: rec.images[i].cam_from_world() for i in rec.images}
+
+    def colmap():
+        o = observations(rec)
+        for k in range(len(o.point_ids)):
+            s, e = o.ptr[k], o.ptr[k + 1]
+            ids = o.image_ids[s:e]
+            pycolmap.estimate_triangulation(o.xy[s:e], [poses[i] for i in ids], [cams[i] for i in ids], opts)
+    theirs = best_of(colmap, 1)
+    print(f"  angtri.retriangulate      {ours:6.2f} s")
+    print(f"  estimate_triangulation    {theirs:6.2f} s   (ratio {theirs / ours:.2f}x)")
+
+
+if __name__ == "__main__":
+    kernels()
+    tracks()
