@@ -30,7 +30,8 @@ test: install
 reconstruct: install
 	$(BIN)/angtri retriangulate data_fixtures/pinhole_model -o $(OUT)/pinhole --overwrite
 	$(BIN)/angtri retriangulate data_fixtures/fisheye_model -o $(OUT)/fisheye --overwrite
-	@echo "outputs: $(OUT)/pinhole $(OUT)/fisheye (points.ply, sparse/, report.json, report.html)"
+	$(BIN)/angtri retriangulate data_fixtures/equirect_model -o $(OUT)/equirect --overwrite
+	@echo "outputs: $(OUT)/pinhole $(OUT)/fisheye $(OUT)/equirect (points.ply, sparse/, report.json, report.html)"
 
 bench: install
 	$(BIN)/python benchmarks/bench_kernels.py

@@ -51,7 +51,7 @@ def _progress(quiet, total):
     if quiet:
         return None, lambda: None
     from tqdm import tqdm
-    bar = tqdm(total=total, unit="stage", file=sys.stderr, leave=False,
+    bar = tqdm(total=total, unit="stage", file=sys.stderr, leave=False, disable=None,
                bar_format="{desc:<20} {bar} {n_fmt}/{total_fmt} [{elapsed}]")
 
     def step(stage):
