@@ -54,9 +54,12 @@ def _progress(quiet, total):
     bar = tqdm(total=total, unit="stage", file=sys.stderr, leave=False, disable=None,
                bar_format="{desc:<20} {bar} {n_fmt}/{total_fmt} [{elapsed}]")
 
+    started = []
+
     def step(stage):
-        if bar.desc:
+        if started:
             bar.update(1)
+        started.append(stage)
         bar.set_description_str(stage)
     return step, bar.close
 

@@ -65,6 +65,12 @@ def test_retriangulate_writes_whole_outputs(tmp_path, kind):
     assert html.count("data:image/png;base64,") >= 5
 
 
+def test_summary_without_quiet(tmp_path):
+    p = run("retriangulate", FIXTURES / "pinhole_model", "-o", tmp_path / "o")
+    assert p.returncode == 0, p.stderr
+    assert "kept" in p.stdout and "reprojection" in p.stdout
+
+
 def test_refuses_non_empty_output_and_overwrites_on_request(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
