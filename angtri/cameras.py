@@ -81,6 +81,11 @@ class Observations:
     def track_lengths(self):
         return np.diff(self.ptr)
 
+    @property
+    def row_track(self):
+        """(M,) index of the track each observation row belongs to."""
+        return np.repeat(np.arange(len(self.ptr) - 1), self.track_lengths)
+
 
 def pose_arrays(rigid):
     """(R (3,3), t (3,)) of a pycolmap.Rigid3d."""
@@ -122,7 +127,7 @@ def reprojection_errors(rec, obs: Observations, points, track_of=None):
     points (T, 3) world; track_of (M,) maps rows to points (default: CSR).
     """
     if track_of is None:
-        track_of = np.repeat(np.arange(len(obs.ptr) - 1), obs.track_lengths)
+        track_of = obs.row_track
     X = points[track_of]
     xc = np.einsum("mij,mj->mi", obs.R, X) + obs.t
     err = np.full(len(X), np.nan)

@@ -15,10 +15,6 @@ REASONS = {int(Status.BEHIND): "behind_camera", int(Status.LARGE_ERROR): "large_
            -1: "too_short"}
 
 
-def _deg(a):
-    return np.degrees(a)
-
-
 def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_parallax_deg=1.5,
                       max_pairs=10, refine=True, images=None, overwrite=False, progress=None):
     """Read MODEL_DIR, retriangulate, write points.ply, sparse/, report.json
@@ -47,7 +43,7 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     ang_in = track_errors(original, obs)
     rep_in = reprojection_errors(rec, obs, original)
     rep_ours = reprojection_errors(rec, obs, np.nan_to_num(tr.points))
-    row_track = np.repeat(np.arange(len(tr.kept)), obs.track_lengths)
+    row_track = obs.row_track
     kept_rows = tr.kept[row_track]
     n_in = np.bincount(row_track, tr.inlier, minlength=len(tr.kept))
     rep_mean = np.bincount(row_track, np.where(tr.inlier, rep_ours, 0.0), minlength=len(tr.kept))
@@ -75,28 +71,28 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
         "counts": {"tracks": int(len(tr.kept)), "kept": int(len(kept)),
                    "discarded": {k: v for k, v in reasons.items() if v},
                    "observations": int(len(obs.xy)), "inlier_observations": int(tr.inlier.sum())},
-        "input": {"angular_error_deg": report.stats(_deg(ang_in)),
+        "input": {"angular_error_deg": report.stats(np.degrees(ang_in)),
                   "reprojection_error_px": report.stats(rep_in)},
-        "ours": {"angular_error_deg": report.stats(_deg(tr.errors[tr.inlier])),
+        "ours": {"angular_error_deg": report.stats(np.degrees(tr.errors[tr.inlier])),
                  "reprojection_error_px": report.stats(rep_ours[tr.inlier])},
         "ours_all_observations_of_kept_tracks": {
-            "angular_error_deg": report.stats(_deg(tr.errors[kept_rows])),
+            "angular_error_deg": report.stats(np.degrees(tr.errors[kept_rows])),
             "reprojection_error_px": report.stats(rep_ours[kept_rows])},
         "timing_s": timing,
     }
     with export.atomic_dir(output, overwrite) as tmp:
         export.write_ply(tmp / "points.ply", tr.points[kept], colors[kept],
-                         error=_deg(res.mean_error), parallax=_deg(res.parallax),
+                         error=np.degrees(res.mean_error), parallax=np.degrees(res.parallax),
                          n_inliers=res.n_inliers, point3D_id=res.point_ids)
         (tmp / "sparse").mkdir()
         out_rec.write_binary(str(tmp / "sparse"))
         timing["write"] = time.perf_counter() - t
         report.write_json(tmp / "report.json", rep)
-        _html(tmp / "report.html", rep, ang_in, rep_in, tr, rep_ours, obs)
+        _html(tmp / "report.html", rep, ang_in, rep_in, tr, rep_ours, obs, n_in)
     return rep
 
 
-def _html(path, rep, ang_in, rep_in, tr, rep_ours, obs):
+def _html(path, rep, ang_in, rep_in, tr, rep_ours, obs, n_in):
     c = rep["counts"]
     summary = [("method", rep["method"]), ("model", rep["options"]["model"]),
                ("tracks", c["tracks"]), ("kept", f"{c['kept']} ({100 * c['kept'] / max(c['tracks'], 1):.1f}%)"),
@@ -107,10 +103,10 @@ def _html(path, rep, ang_in, rep_in, tr, rep_ours, obs):
                  ("ours angular error (inliers)", rep["ours"]["angular_error_deg"], "°"),
                  ("input reprojection error", rep["input"]["reprojection_error_px"], "px"),
                  ("ours reprojection error (inliers)", rep["ours"]["reprojection_error_px"], "px")]
-    plots = [("Angular error", "degrees", [("input", _deg(ang_in)), ("ours (inliers)", _deg(tr.errors[tr.inlier]))]),
+    plots = [("Angular error", "degrees", [("input", np.degrees(ang_in)), ("ours (inliers)", np.degrees(tr.errors[tr.inlier]))]),
              ("Reprojection error", "pixels", [("input", rep_in), ("ours (inliers)", rep_ours[tr.inlier])]),
-             ("Parallax of the winning pair", "degrees", [("ours", _deg(tr.parallax[tr.kept]))]),
+             ("Parallax of the winning pair", "degrees", [("ours", np.degrees(tr.parallax[tr.kept]))]),
              ("Track length", "observations", [("input", obs.track_lengths),
-                                                ("ours (inliers)", np.bincount(np.repeat(np.arange(len(tr.kept)), obs.track_lengths), tr.inlier, minlength=len(tr.kept))[tr.kept])]),
+                                                ("ours (inliers)", n_in[tr.kept])]),
              ("Discard reasons", None, c["discarded"] or {"none": 0})]
     report.write_html(path, f"angtri retriangulate — {rep['method']}", summary, stat_rows, plots)

@@ -280,7 +280,7 @@ def retriangulate_tracks(obs: Observations, method="l1", max_error=math.radians(
     parallax = np.full(T, np.nan)
     parallax[tr] = par[win]
     errors = track_errors(np.nan_to_num(points), obs)
-    row_track = np.repeat(np.arange(T), obs.track_lengths)
+    row_track = obs.row_track
     inlier = kept[row_track] & (errors <= eps)
     timing["score"] = time.perf_counter() - t0
 
@@ -339,7 +339,7 @@ def retriangulate(reconstruction, method="l1", max_error=math.radians(2.0),
     metric = pixel_metric(reconstruction, obs) if refine else None
     res = retriangulate_tracks(obs, method, max_error, min_parallax, max_pairs, refine, metric)
     k = np.flatnonzero(res.kept)
-    row_track = np.repeat(np.arange(len(res.kept)), obs.track_lengths)
+    row_track = obs.row_track
     n_in = np.bincount(row_track, res.inlier, minlength=len(res.kept))
     err_sum = np.bincount(row_track, np.where(res.inlier, res.errors, 0.0), minlength=len(res.kept))
     return Retriangulation(obs.point_ids[k], res.points[k], err_sum[k] / n_in[k],
