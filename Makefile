@@ -35,6 +35,7 @@ reconstruct: install
 
 bench: install
 	$(BIN)/python benchmarks/bench_kernels.py
+	$(BIN)/python benchmarks/bench_retriangulate.py
 
 fixtures: install
 	$(BIN)/python data_fixtures/make_fixtures.py

@@ -10,6 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
+from numba import njit, prange
+
+from . import colmap
 
 
 # pycolmap 4.2 folds fisheye rays beyond 90 degrees off-axis: its unprojection
@@ -66,16 +69,29 @@ def project(cam, xc, check_cheirality=True):
 
 @dataclass
 class Observations:
-    point_ids: np.ndarray   # (T,) original point3D ids
+    point_ids: np.ndarray   # (T,) original point3D ids, ascending
     ptr: np.ndarray         # (T+1,) int64 CSR offsets into the rows below
     image_ids: np.ndarray   # (M,) image id of each observation
     point2D_idx: np.ndarray  # (M,)
     xy: np.ndarray          # (M, 2) pixels
     rays: np.ndarray        # (M, 3) unit rays in the camera frame
-    R: np.ndarray           # (M, 3, 3) cam_from_world rotation of the image
-    t: np.ndarray           # (M, 3) cam_from_world translation
     dirs: np.ndarray        # (M, 3) rays in the world frame
     centres: np.ndarray     # (M, 3) camera centres in the world frame
+    image_index: np.ndarray  # (M,) row of the observation's image in image_R/image_t
+    image_R: np.ndarray     # (I, 3, 3) cam_from_world rotation of each image
+    image_t: np.ndarray     # (I, 3) cam_from_world translation
+    camera_ids: np.ndarray  # (M,) camera id of each observation
+    xyz: np.ndarray = None  # (T, 3) the model's own point positions
+    rgb: np.ndarray = None  # (T, 3) uint8, the model's point colours
+
+    @property
+    def R(self):
+        """(M, 3, 3) cam_from_world rotation of each observation's image."""
+        return self.image_R[self.image_index]
+
+    @property
+    def t(self):
+        return self.image_t[self.image_index]
 
     @property
     def track_lengths(self):
@@ -86,6 +102,37 @@ class Observations:
         """(M,) index of the track each observation row belongs to."""
         return np.repeat(np.arange(len(self.ptr) - 1), self.track_lengths)
 
+    def by_camera(self):
+        """(camera id, rows) for each camera that has observations."""
+        return colmap.group(self.camera_ids)
+
+    def cam_points(self, X, rows=None):
+        """Points X (len(rows), 3), world, in the frames of observations `rows`."""
+        rows = np.arange(len(self.xy)) if rows is None else rows
+        return _to_cam(self.image_R, self.image_t, self.image_index[rows],
+                       np.ascontiguousarray(X, dtype=np.float64))
+
+
+@njit(parallel=True, cache=True)
+def _to_cam(R, t, idx, X):
+    out = np.empty_like(X)
+    for m in prange(len(idx)):
+        k = idx[m]
+        for i in range(3):
+            out[m, i] = R[k, i, 0] * X[m, 0] + R[k, i, 1] * X[m, 1] + R[k, i, 2] * X[m, 2] + t[k, i]
+    return out
+
+
+@njit(parallel=True, cache=True)
+def _to_world(R, idx, v):
+    """R[idx]^T v row-wise: camera-frame vectors v to the world frame."""
+    out = np.empty_like(v)
+    for m in prange(len(idx)):
+        k = idx[m]
+        for i in range(3):
+            out[m, i] = R[k, 0, i] * v[m, 0] + R[k, 1, i] * v[m, 1] + R[k, 2, i] * v[m, 2]
+    return out
+
 
 def pose_arrays(rigid):
     """(R (3,3), t (3,)) of a pycolmap.Rigid3d."""
@@ -93,31 +140,28 @@ def pose_arrays(rigid):
 
 
 def observations(rec: pycolmap.Reconstruction) -> Observations:
-    """Every observation of every 3D point of `rec`, grouped by track."""
-    point_ids = np.array(sorted(rec.points3D), dtype=np.int64)
-    lengths = np.empty(len(point_ids), np.int64)
-    image_ids, p2d = [], []
-    for k, pid in enumerate(point_ids):
-        els = rec.points3D[pid].track.elements
-        lengths[k] = len(els)
-        image_ids.extend(e.image_id for e in els)
-        p2d.extend(e.point2D_idx for e in els)
-    image_ids = np.array(image_ids, dtype=np.int64)
-    p2d = np.array(p2d, dtype=np.int64)
-    m = len(image_ids)
-    xy, rays = np.empty((m, 2)), np.empty((m, 3))
-    R, t = np.empty((m, 3, 3)), np.empty((m, 3))
-    for iid in np.unique(image_ids):
-        rows = np.flatnonzero(image_ids == iid)
-        img = rec.images[int(iid)]
-        pts = img.points2D
-        xy[rows] = np.array([pts[int(j)].xy for j in p2d[rows]]).reshape(-1, 2)
-        rays[rows] = cam_rays(rec.cameras[img.camera_id], xy[rows])
-        R[rows], t[rows] = pose_arrays(img.cam_from_world())
-    dirs = np.einsum("mji,mj->mi", R, rays)           # R^T ray
-    centres = -np.einsum("mji,mj->mi", R, t)          # -R^T t
-    ptr = np.concatenate([[0], np.cumsum(lengths)])
-    return Observations(point_ids, ptr, image_ids, p2d, xy, rays, R, t, dirs, centres)
+    """Every observation of every 3D point of `rec`, grouped by track
+    (tracks in ascending point3D id, elements in track order)."""
+    a = colmap.model_arrays(rec)
+    image_ids = a["image_ids"]
+    iids = np.unique(image_ids)
+    pos = np.zeros(int(iids.max(initial=0)) + 1, np.int64)
+    pos[iids] = np.arange(len(iids))
+    pos = pos[image_ids]
+    poses = [pose_arrays(rec.images[int(i)].cam_from_world()) for i in iids]
+    Ri = np.array([p[0] for p in poses]).reshape(-1, 3, 3)
+    ti = np.array([p[1] for p in poses]).reshape(-1, 3)
+    camera_ids = np.array([rec.images[int(i)].camera_id for i in iids], np.int64).reshape(-1)[pos]
+    xy = a["xy"]
+    rays = np.empty((len(xy), 3))
+    for cid, rows in colmap.group(camera_ids):
+        if len(rows) == len(xy):  # one camera: no gathers
+            rows = slice(None)
+        rays[rows] = cam_rays(rec.cameras[cid], xy[rows])
+    dirs = _to_world(Ri, pos, rays)
+    centres = -np.einsum("nji,nj->ni", Ri, ti)[pos]              # -R^T t
+    return Observations(a["point_ids"], a["ptr"], image_ids, a["point2D_idx"], xy, rays,
+                        dirs, centres, pos, Ri, ti, camera_ids, a["xyz"], a["rgb"])
 
 
 def reprojection_errors(rec, obs: Observations, points, track_of=None):
@@ -128,54 +172,95 @@ def reprojection_errors(rec, obs: Observations, points, track_of=None):
     """
     if track_of is None:
         track_of = obs.row_track
-    X = points[track_of]
-    xc = np.einsum("mij,mj->mi", obs.R, X) + obs.t
-    err = np.full(len(X), np.nan)
-    for iid in np.unique(obs.image_ids):
-        rows = np.flatnonzero(obs.image_ids == iid)
-        cam = rec.cameras[rec.images[int(iid)].camera_id]
-        ok = np.isfinite(xc[rows]).all(1)
-        if ok.any():
-            uv = project(cam, xc[rows[ok]])
-            err[rows[ok]] = np.linalg.norm(uv - obs.xy[rows[ok]], axis=1)
+    xc = obs.cam_points(np.asarray(points, dtype=np.float64)[track_of])
+    err = np.full(len(xc), np.nan)
+    for cid, rows in obs.by_camera():
+        rows = rows[np.isfinite(xc[rows]).all(1)]
+        if len(rows):
+            uv = project(rec.cameras[cid], xc[rows])
+            err[rows] = np.sqrt(((uv - obs.xy[rows]) ** 2).sum(1))
     return err
 
 
-def pixel_metric(rec, obs: Observations, step=1e-6):
-    """(M, 3, 3) metric Q per observation: for a world point X seen from the
-    observation's centre c along its world ray d, (X-c)^T Q (X-c) / (d.(X-c))^2
-    is, to first order, its squared reprojection error in pixels.
+@njit(parallel=True, cache=True)
+def _tangent_basis(r):
+    """Orthonormal e1, e2 normal to each unit ray r."""
+    e1, e2 = np.empty_like(r), np.empty_like(r)
+    for m in prange(len(r)):
+        x, y, z = r[m, 0], r[m, 1], r[m, 2]
+        if abs(x) < 0.9:   # e1 = r x (1, 0, 0)
+            a, b, c = 0.0, z, -y
+        else:              # e1 = r x (0, 1, 0)
+            a, b, c = -z, 0.0, x
+        n = np.sqrt(a * a + b * b + c * c)
+        a, b, c = a / n, b / n, c / n
+        e1[m, 0], e1[m, 1], e1[m, 2] = a, b, c
+        e2[m, 0], e2[m, 1], e2[m, 2] = y * c - z * b, z * a - x * c, x * b - y * a
+    return e1, e2
 
-    Q = G^T G with G = J E^T: E (3x2) an orthonormal basis normal to d, J the
-    2x2 Jacobian of the camera model's projection with respect to the
-    gnomonic coordinates of the ray in that basis (finite differences through
-    `Camera.img_from_cam`, so any COLMAP model works). Where the projection
-    has no finite Jacobian (e.g. an equirectangular pole), Q falls back to
-    s^2 (I - d d^T) with s the image's median pixel scale.
+
+@njit(parallel=True, cache=True)
+def _metric(U, step, e1, e2, R, idx, G):
+    """G = J [R^T e1, R^T e2]^T per observation, J the finite-difference
+    Jacobian from the pixels U[0] of the ray and U[1], U[2] of the ray moved
+    by step along e1, e2. Returns where J is not finite."""
+    bad = np.zeros(len(idx), np.bool_)
+    for m in prange(len(idx)):
+        k = idx[m]
+        j00 = (U[1, m, 0] - U[0, m, 0]) / step
+        j10 = (U[1, m, 1] - U[0, m, 1]) / step
+        j01 = (U[2, m, 0] - U[0, m, 0]) / step
+        j11 = (U[2, m, 1] - U[0, m, 1]) / step
+        for i in range(3):
+            w1 = R[k, 0, i] * e1[m, 0] + R[k, 1, i] * e1[m, 1] + R[k, 2, i] * e1[m, 2]
+            w2 = R[k, 0, i] * e2[m, 0] + R[k, 1, i] * e2[m, 1] + R[k, 2, i] * e2[m, 2]
+            G[m, 0, i] = j00 * w1 + j01 * w2
+            G[m, 1, i] = j10 * w1 + j11 * w2
+        bad[m] = not np.isfinite(j00 * j11 - j01 * j10)
+    return bad
+
+
+def angular_metric(dirs):
+    """(M, 2, 3) float32 G whose rows span the plane normal to each world ray:
+    the pure angular metric (tan^2 of the error) for `refine`."""
+    e1, e2 = _tangent_basis(np.ascontiguousarray(dirs, dtype=np.float64))
+    return np.stack([e1, e2], axis=1).astype(np.float32)
+
+
+def pixel_metric(rec, obs: Observations, step=1e-6):
+    """(M, 2, 3) float32 metric G per observation: for a world point X seen
+    from the observation's centre c along its world ray d,
+    |G (X-c)|^2 / (d.(X-c))^2 is, to first order, its squared reprojection
+    error in pixels.
+
+    G = J E^T: E (3x2) an orthonormal basis normal to d, J the 2x2 Jacobian
+    of the camera model's projection with respect to the gnomonic coordinates
+    of the ray in that basis (finite differences through the camera model, so
+    any COLMAP model works). Where the projection has no finite Jacobian
+    (e.g. an equirectangular pole), G falls back to s E^T with s^2 the median
+    |det J| of up to 1000 of the camera's other observations. float32 is
+    plenty for a weighting and halves the memory traffic.
     """
-    r = obs.rays
-    helper = np.where(np.abs(r[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
-    e1 = np.cross(r, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(r, e1)
-    J = np.full((len(r), 2, 2), np.nan)
-    for iid in np.unique(obs.image_ids):
-        rows = np.flatnonzero(obs.image_ids == iid)
-        cam = rec.cameras[rec.images[int(iid)].camera_id]
-        u0 = project(cam, r[rows], check_cheirality=False)
-        for a, e in enumerate((e1, e2)):
-            u = project(cam, r[rows] + step * e[rows], check_cheirality=False)
-            J[rows, :, a] = (u - u0) / step
-    E = np.stack([np.einsum("mji,mj->mi", obs.R, e) for e in (e1, e2)], axis=2)  # world
-    G = J @ np.swapaxes(E, 1, 2)
-    Q = np.swapaxes(G, 1, 2) @ G
-    bad = ~np.isfinite(Q).all(axis=(1, 2))
+    r = np.ascontiguousarray(obs.rays)
+    e1, e2 = _tangent_basis(r)
+    U = np.empty((3, len(r), 2))
+    for cid, rows in obs.by_camera():
+        cam = rec.cameras[cid]
+        if len(rows) == len(r):  # one camera: no gathers
+            rows = slice(None)
+        rr = r[rows]
+        U[0, rows] = project(cam, rr, check_cheirality=False)
+        U[1, rows] = project(cam, rr + step * e1[rows], check_cheirality=False)
+        U[2, rows] = project(cam, rr + step * e2[rows], check_cheirality=False)
+    G = np.empty((len(r), 2, 3), np.float32)
+    bad = _metric(U, step, e1, e2, obs.image_R, obs.image_index, G)
     if bad.any():
-        scale2 = np.abs(np.linalg.det(np.where(np.isfinite(J), J, np.nan)))
-        for iid in np.unique(obs.image_ids[bad]):
-            rows = obs.image_ids == iid
-            s2 = np.nanmedian(scale2[rows]) if np.isfinite(scale2[rows]).any() else 1.0
-            sel = rows & bad
-            d = obs.dirs[sel]
-            Q[sel] = s2 * (np.eye(3) - d[:, :, None] * d[:, None, :])
-    return Q
+        for cid, rows in obs.by_camera():
+            good, sel = rows[~bad[rows]], rows[bad[rows]]
+            if not len(sel):
+                continue
+            g = G[good[:1000]].astype(np.float64)
+            s2 = float(np.median(np.abs(np.linalg.det(g @ np.swapaxes(g, 1, 2))) ** 0.5)) \
+                if len(g) else 1.0
+            G[sel] = np.sqrt(s2) * angular_metric(obs.dirs[sel])
+    return G

@@ -39,7 +39,7 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
 
     t = time.perf_counter()
     step("measuring errors")
-    original = np.array([rec.points3D[int(p)].xyz for p in obs.point_ids]).reshape(-1, 3)
+    original = obs.xyz
     ang_in = track_errors(original, obs)
     rep_in = reprojection_errors(rec, obs, original)
     rep_ours = reprojection_errors(rec, obs, np.nan_to_num(tr.points))
@@ -53,7 +53,7 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     t = time.perf_counter()
     step("writing outputs")
     kept = np.flatnonzero(tr.kept)
-    colors = np.array([rec.points3D[int(p)].color for p in obs.point_ids]).reshape(-1, 3)
+    colors = obs.rgb.copy()
     tracks = [list(zip(obs.image_ids[obs.ptr[k]:obs.ptr[k + 1]][tr.inlier[obs.ptr[k]:obs.ptr[k + 1]]],
                        obs.point2D_idx[obs.ptr[k]:obs.ptr[k + 1]][tr.inlier[obs.ptr[k]:obs.ptr[k + 1]]]))
               for k in kept]

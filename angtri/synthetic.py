@@ -165,3 +165,38 @@ def synthetic_model(kind, n_points=400, n_images=6, seed=0, point_noise=0.05):
                               np.array([200, 120, 40], np.uint8))
         gt[pid] = X[k]
     return rec, gt
+
+
+def strip_model(n_points=100_000, n_images=200, seed=0, sigma=1.0):
+    """A large pinhole model for benchmarks: `n_images` cameras on a line,
+    looking sideways at a strip of points, each point seen by about ten of
+    them (with the defaults, ~1 M observations). Returns (rec, {pid: xyz})."""
+    import pycolmap
+    rng = np.random.default_rng(seed)
+    cam = pycolmap.Camera.create_from_model_name(1, "PINHOLE", 500.0, 640, 480)
+    cam.params = [500.0, 500.0, 320.0, 240.0]
+    X = np.column_stack([rng.uniform(-3, n_images + 3, n_points), rng.uniform(-3, 3, n_points),
+                         rng.uniform(6, 10, n_points)])
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(cam)
+    tracks = [[] for _ in range(n_points)]
+    for i in range(n_images):
+        R = rotation(rng.normal(0, 0.01, 3))
+        t = -R @ np.array([i, rng.normal(0, 0.1), 0.0])
+        xc = X @ R.T + t
+        uv = xc[:, :2] / xc[:, 2:] * 500.0 + (320.0, 240.0)
+        idx = np.flatnonzero((uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480))
+        kp = uv[idx] + rng.normal(0, sigma, (len(idx), 2))
+        img = pycolmap.Image(name=f"strip_{i:04d}.png", keypoints=kp, camera_id=1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+        for j, k in enumerate(idx):
+            tracks[k].append((i + 1, j))
+    gt = {}
+    for k, els in enumerate(tracks):
+        if len(els) < 2:
+            continue
+        pid = rec.add_point3D(X[k] + rng.normal(0, 0.05, 3),
+                              pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in els]),
+                              np.array([200, 120, 40], np.uint8))
+        gt[pid] = X[k]
+    return rec, gt

@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from .cameras import Observations
-from .triangulate import Status, relative_pose, triangulate
+from .cameras import Observations, angular_metric
+from .triangulate import Status, triangulate
 
 _NJ = dict(cache=True, error_model="numpy")
 
@@ -85,89 +85,122 @@ def _obs_error(X, d, c):
 
 
 @njit(parallel=True, **_NJ)
-def _score(X, track_of, ptr, dirs, centres, eps, norm, out_cost, out_inliers):
-    """Inlier count and cost (over inliers: 0 sum, 1 sum of squares, 2 max) of
-    each hypothesis X[h] against every observation of its track."""
-    for h in prange(len(X)):
-        k = track_of[h]
-        cost, n = 0.0, 0
-        for o in range(ptr[k], ptr[k + 1]):
-            e = _obs_error(X[h], dirs[o], centres[o])
-            if e <= eps:
-                n += 1
-                if norm == 0:
-                    cost += e
-                elif norm == 1:
-                    cost += e * e
-                else:
-                    cost = max(cost, e)
-        out_cost[h], out_inliers[h] = cost, n
+def _best(X, status, offsets, ptr, dirs, centres, eps, norm, out_win, out_reason):
+    """Winning hypothesis of each track (-1 if none survived): the most
+    inliers (angular error <= eps) against all the track's observations,
+    then the lowest cost over them (norm 0: sum, 1: sum of squares, 2: max),
+    then the lowest index. Hypotheses of track k are offsets[k]:offsets[k+1].
+    out_reason: OK for a kept track, else the failure that came closest to
+    success (low parallax, large error, behind, degenerate), -1 if the
+    track had no hypothesis."""
+    rank = np.array([-1, 2, 1, 0, 3])     # Status -> closeness (0 closest)
+    status_of = np.array([3, 2, 1, 4])
+    for k in prange(len(ptr) - 1):
+        win, best_n, best_cost, fail = -1, -1, np.inf, 4
+        for h in range(offsets[k], offsets[k + 1]):
+            if status[h] != 0:
+                fail = min(fail, rank[status[h]])
+                continue
+            cost, n, lost = 0.0, 0, False
+            for o in range(ptr[k], ptr[k + 1]):
+                e = _obs_error(X[h], dirs[o], centres[o])
+                if e <= eps:
+                    n += 1
+                    if norm == 0:
+                        cost += e
+                    elif norm == 1:
+                        cost += e * e
+                    else:
+                        cost = max(cost, e)
+                # Stop once this hypothesis can no longer win (costs only grow).
+                reach = n + ptr[k + 1] - 1 - o
+                if reach < best_n or (reach == best_n and cost >= best_cost):
+                    lost = True
+                    break
+            if not lost and (n > best_n or (n == best_n and cost < best_cost)):
+                win, best_n, best_cost = h, n, cost
+        out_win[k] = win
+        out_reason[k] = 0 if win >= 0 else (-1 if fail == 4 else status_of[fail])
 
 
 @njit(**_NJ)
-def _sq_residual(x, d, c, Q):
-    """(X - c)^T Q (X - c) / (d . (X - c))^2: the squared tangent-plane error
-    of X seen along ray d from c, in the metric Q (see `retriangulate_tracks`)."""
-    v = x - c
-    dv = d[0] * v[0] + d[1] * v[1] + d[2] * v[2]
-    q = 0.0
-    for i in range(3):
-        for j in range(3):
-            q += v[i] * Q[i, j] * v[j]
-    return q / (dv * dv)
+def _sq_residual(x, d, c, G):
+    """|G (X - c)|^2 / (d . (X - c))^2: the squared tangent-plane error of X
+    seen along ray d from c, in the metric G (see `retriangulate_tracks`)."""
+    v0, v1, v2 = x[0] - c[0], x[1] - c[1], x[2] - c[2]
+    dv = d[0] * v0 + d[1] * v1 + d[2] * v2
+    g0 = G[0, 0] * v0 + G[0, 1] * v1 + G[0, 2] * v2
+    g1 = G[1, 0] * v0 + G[1, 1] * v1 + G[1, 2] * v2
+    return (g0 * g0 + g1 * g1) / (dv * dv)
 
 
 @njit(parallel=True, **_NJ)
-def _refine(X, ptr, inlier, dirs, centres, Q, iters, out, out_cost0, out_cost1):
+def _refine(X, ptr, inlier, dirs, centres, G, iters, eps, out, out_err, out_take):
     """Multi-view refinement over each track's inliers: iteratively reweighted
-    least squares on sum_k (X - c_k)^T Q_k (X - c_k) / (d_k . (X - c_k))^2.
-    Also returns that cost before and after."""
+    least squares on sum_k |G_k (X - c_k)|^2 / (d_k . (X - c_k))^2.
+    A track takes the refined point (out_take) only if that cost did not grow
+    and no inlier's angular error left eps; out_err holds every observation's
+    angular error against the point the track ends with."""
     for k in prange(len(ptr) - 1):
-        x = X[k].copy()
+        x0, x1, x2 = X[k, 0], X[k, 1], X[k, 2]
         c0 = 0.0
+        n_in = 0
         for o in range(ptr[k], ptr[k + 1]):
             if inlier[o]:
-                c0 += _sq_residual(x, dirs[o], centres[o], Q[o])
+                c0 += _sq_residual(X[k], dirs[o], centres[o], G[o])
+                n_in += 1
+        if n_in < 2:
+            out_take[k] = False
+            continue
         for _ in range(iters):
-            A = np.zeros((3, 3))
-            b = np.zeros(3)
+            # normal equations A x = b of the weighted quadratic at fixed weights
+            a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
             for o in range(ptr[k], ptr[k + 1]):
                 if not inlier[o]:
                     continue
                 d, c = dirs[o], centres[o]
-                v = x - c
-                dv = d[0] * v[0] + d[1] * v[1] + d[2] * v[2]
+                dv = d[0] * (x0 - c[0]) + d[1] * (x1 - c[1]) + d[2] * (x2 - c[2])
                 w = 1.0 / (dv * dv)
-                for i in range(3):
-                    for j in range(3):
-                        A[i, j] += w * Q[o, i, j]
-                        b[i] += w * Q[o, i, j] * c[j]
-            x = _solve3(A, b, x)
+                for r in range(2):
+                    g0, g1, g2 = G[o, r, 0], G[o, r, 1], G[o, r, 2]
+                    gc = w * (g0 * c[0] + g1 * c[1] + g2 * c[2])
+                    a00 += w * g0 * g0
+                    a01 += w * g0 * g1
+                    a02 += w * g0 * g2
+                    a11 += w * g1 * g1
+                    a12 += w * g1 * g2
+                    a22 += w * g2 * g2
+                    b0 += gc * g0
+                    b1 += gc * g1
+                    b2 += gc * g2
+            # Cramer's rule on the symmetric 3x3 system; stop if singular
+            c00 = a11 * a22 - a12 * a12
+            c01 = a12 * a02 - a01 * a22
+            c02 = a01 * a12 - a11 * a02
+            det = a00 * c00 + a01 * c01 + a02 * c02
+            if not abs(det) > 1e-300:
+                break
+            y0 = (b0 * c00 + b1 * c01 + b2 * c02) / det
+            y1 = (b0 * c01 + b1 * (a00 * a22 - a02 * a02) + b2 * (a02 * a01 - a00 * a12)) / det
+            y2 = (b0 * c02 + b1 * (a01 * a02 - a00 * a12) + b2 * (a00 * a11 - a01 * a01)) / det
+            step = abs(y0 - x0) + abs(y1 - x1) + abs(y2 - x2)
+            x0, x1, x2 = y0, y1, y2
+            if step <= 1e-10 * (abs(x0) + abs(x1) + abs(x2)):
+                break
+        x = np.array([x0, x1, x2])
         c1 = 0.0
+        take = np.isfinite(x0) and np.isfinite(x1) and np.isfinite(x2)
         for o in range(ptr[k], ptr[k + 1]):
             if inlier[o]:
-                c1 += _sq_residual(x, dirs[o], centres[o], Q[o])
-        out[k] = x
-        out_cost0[k], out_cost1[k] = c0, c1
-
-
-@njit(**_NJ)
-def _solve3(A, b, fallback):
-    """Cramer's rule for a 3x3 system; `fallback` if it is singular."""
-    c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
-    c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
-    c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
-    det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
-    if not abs(det) > 1e-300:
-        return fallback
-    x = np.empty(3)
-    x[0] = (b[0] * c00 + b[1] * (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2])
-            + b[2] * (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1])) / det
-    x[1] = (b[0] * c01 + b[1] * (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0])
-            + b[2] * (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2])) / det
-    x[2] = (b[0] * c02 + b[1] * (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1])
-            + b[2] * (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0])) / det
-    return x
+                c1 += _sq_residual(x, dirs[o], centres[o], G[o])
+                if not _obs_error(x, dirs[o], centres[o]) <= eps:
+                    take = False
+        take = take and c1 <= c0
+        out_take[k] = take
+        if take:
+            out[k] = x
+            for o in range(ptr[k], ptr[k + 1]):
+                out_err[o] = _obs_error(x, dirs[o], centres[o])
 
 
 @njit(parallel=True, **_NJ)
@@ -186,8 +219,6 @@ def track_errors(X, obs: Observations):
 
 
 _NORMS = {"l1": 0, "l2": 1, "midpoint": 1, "linf": 2}
-# Track-level reasons: the failure that came closest to success wins.
-_REASON_ORDER = (Status.LOW_PARALLAX, Status.LARGE_ERROR, Status.BEHIND, Status.DEGENERATE)
 
 
 @dataclass
@@ -210,6 +241,29 @@ class TrackResult:
     timing_s: dict = field(default_factory=dict)
 
 
+@njit(parallel=True, **_NJ)
+def _pair_inputs(a, b, dirs, centres):
+    n = len(a)
+    f0, f1, t = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    usable = np.empty(n, np.bool_)
+    for h in prange(n):
+        tt = 0.0
+        for i in range(3):
+            f0[h, i] = dirs[a[h], i]
+            f1[h, i] = dirs[b[h], i]
+            t[h, i] = centres[a[h], i] - centres[b[h], i]
+            tt += t[h, i] * t[h, i]
+        usable[h] = tt > 0
+    return f0, f1, t, usable
+
+
+@njit(parallel=True, **_NJ)
+def _add_rows(X, centres, b):
+    for h in prange(len(X)):
+        for i in range(3):
+            X[h, i] += centres[b[h], i]
+
+
 def _hypotheses(obs: Observations, max_pairs: int):
     L = obs.track_lengths
     caps = np.minimum(L * (L - 1) // 2, max_pairs)
@@ -217,7 +271,7 @@ def _hypotheses(obs: Observations, max_pairs: int):
     h = int(offsets[-1])
     a, b, track = np.empty(h, np.int64), np.empty(h, np.int64), np.empty(h, np.int64)
     _select_pairs(obs.ptr, obs.dirs, max_pairs, offsets, a, b, track)
-    return a, b, track
+    return a, b, track, offsets
 
 
 def retriangulate_tracks(obs: Observations, method="l1", max_error=math.radians(2.0),
@@ -235,75 +289,64 @@ def retriangulate_tracks(obs: Observations, method="l1", max_error=math.radians(
       midpoint: sum of squares, linf: max).
     - Refine (default): the winner is polished over its inliers by least
       squares on each ray's tangent-plane (gnomonic) angular error, in the
-      metric `metric` (M, 3, 3) per observation: `cameras.pixel_metric` makes
-      that the first-order reprojection error in pixels of the observation's
-      own camera model; None uses I - d d^T (pure angular, tan^2 of the
-      error). The refined point is kept only if that cost does not grow and
-      no inlier leaves the error threshold.
+      metric `metric` (M, 2, 3) per observation, |G v|^2 / (d.v)^2:
+      `cameras.pixel_metric` makes that the first-order reprojection error in
+      pixels of the observation's own camera model; None uses
+      `cameras.angular_metric` (pure angular, tan^2 of the error). At most
+      3 IRLS steps (it converges to ~1e-9 relative in 3 on our benchmarks).
+      The refined point is kept only if that cost does not grow and no
+      inlier leaves the error threshold.
     """
     import time
     timing = {}
     t0 = time.perf_counter()
     T, M = len(obs.ptr) - 1, len(obs.dirs)
-    a, b, track = _hypotheses(obs, int(max_pairs))
-    R, t = relative_pose(obs.R[a], obs.t[a], obs.R[b], obs.t[b])
+    a, b, track, offsets = _hypotheses(obs, int(max_pairs))
+    # Each hypothesis in world-aligned frames at its two centres: x1 = x0 +
+    # (c_a - c_b), so no per-pair rotation (angles do not depend on the frame).
     # Two observations from one centre (same image, or a rig's coincident
     # cameras) cannot triangulate: such hypotheses are degenerate, not errors.
-    usable = np.einsum("ij,ij->i", t, t) > 0
-    status = np.full(len(a), Status.DEGENERATE, np.int8)
-    X = np.full((len(a), 3), np.nan)
-    par = np.full(len(a), np.nan)
+    f0, f1, t, usable = _pair_inputs(a, b, obs.dirs, obs.centres)
     timing["pairs"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    u = np.flatnonzero(usable)
-    res = triangulate(obs.rays[a[u]], obs.rays[b[u]], R[u], t[u], method,
-                      max_error=max_error, min_parallax=min_parallax)
-    # camera b frame -> world: x_w = R_b^T (x_b - t_b)
-    X[u] = np.einsum("nji,nj->ni", obs.R[b[u]], res.points - obs.t[b[u]])
-    status[u], par[u] = res.status, res.parallax
+    if usable.all():
+        res = triangulate(f0, f1, np.eye(3), t, method,
+                          max_error=max_error, min_parallax=min_parallax)
+        X, status, par = res.points, res.status, res.parallax
+    else:
+        u = np.flatnonzero(usable)
+        res = triangulate(f0[u], f1[u], np.eye(3), t[u], method,
+                          max_error=max_error, min_parallax=min_parallax)
+        status = np.full(len(a), Status.DEGENERATE, np.int8)
+        X, par = np.full((len(a), 3), np.nan), np.full(len(a), np.nan)
+        X[u], status[u], par[u] = res.points, res.status, res.parallax
+    _add_rows(X, obs.centres, b)   # camera b's world-aligned frame -> world
     timing["triangulate"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     eps = math.pi / 2 if max_error is None else float(max_error)
-    ok = np.flatnonzero(status == Status.OK)
-    cost, n_in = np.empty(len(ok)), np.empty(len(ok), np.int64)
-    _score(np.ascontiguousarray(X[ok]), track[ok], obs.ptr, obs.dirs, obs.centres,
-           eps, _NORMS[method], cost, n_in)
-    order = np.lexsort((cost, -n_in, track[ok]))
-    tr, first = np.unique(track[ok][order], return_index=True)
-    win = ok[order[first]]                     # best hypothesis of each kept track
-    kept = np.zeros(T, bool)
-    kept[tr] = True
+    win, reasons = np.empty(T, np.int64), np.empty(T, np.int8)
+    _best(X, status, offsets, obs.ptr, obs.dirs, obs.centres, eps, _NORMS[method], win, reasons)
+    kept = win >= 0
     points = np.full((T, 3), np.nan)
-    points[tr] = X[win]
+    points[kept] = X[win[kept]]
     parallax = np.full(T, np.nan)
-    parallax[tr] = par[win]
+    parallax[kept] = par[win[kept]]
     errors = track_errors(np.nan_to_num(points), obs)
-    row_track = obs.row_track
-    inlier = kept[row_track] & (errors <= eps)
+    inlier = kept[obs.row_track] & (errors <= eps)
     timing["score"] = time.perf_counter() - t0
 
     pairwise = points.copy()
     if refine:
         t0 = time.perf_counter()
         if metric is None:
-            metric = np.eye(3) - obs.dirs[:, :, None] * obs.dirs[:, None, :]
-        refined, cost0, cost1 = np.empty_like(points), np.empty(T), np.empty(T)
-        _refine(np.nan_to_num(points), obs.ptr, inlier, obs.dirs, obs.centres,
-                np.ascontiguousarray(metric), 5, refined, cost0, cost1)
-        e_ref = track_errors(refined, obs)
-        worse = np.bincount(row_track, inlier & ~(e_ref <= eps), minlength=T) > 0
-        take = kept & ~worse & (cost1 <= cost0) & np.isfinite(refined).all(1)
-        points[take] = refined[take]
-        errors = np.where(take[row_track], e_ref, errors)
+            metric = angular_metric(obs.dirs)
+        take = np.empty(T, np.bool_)
+        _refine(np.nan_to_num(pairwise), obs.ptr, inlier, obs.dirs, obs.centres,
+                np.ascontiguousarray(metric), 3, eps, points, errors, take)
         timing["refine"] = time.perf_counter() - t0
 
-    reasons = np.full(T, -1, np.int8)
-    reasons[kept] = Status.OK
-    for reason in _REASON_ORDER:
-        has = np.bincount(track, status == reason, minlength=T) > 0
-        reasons[(reasons == -1) & has & (obs.track_lengths >= 2)] = reason
     return TrackResult(kept, points, inlier, errors, parallax, reasons, pairwise, timing)
 
 

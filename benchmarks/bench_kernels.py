@@ -1,8 +1,6 @@
 """Kernel throughput on one thread, as ratios against baselines timed in the
 same process: a plain vectorised numpy midpoint (structure of arrays) and
-cv2.triangulatePoints. Also angtri.retriangulate against
-pycolmap.estimate_triangulation track by track on a synthetic model.
-Run: make bench"""
+cv2.triangulatePoints. Run: make bench"""
 import math
 import time
 
@@ -10,10 +8,8 @@ import angtri  # noqa: F401  (system zlib before pycolmap)
 import cv2
 import numba
 import numpy as np
-import pycolmap
 
 from angtri import synthetic
-from angtri.cameras import observations
 
 PAPER = {"midpoint": 1.0, "l1": 0.71, "l2": 0.016, "linf": 0.33}  # Table 3, relative to midpoint
 
@@ -72,29 +68,5 @@ def kernels(n=2_000_000):
           f"({s_all / speeds['l1']:.2f}x one thread)")
 
 
-def tracks(n_points=20_000, n_images=30):
-    rec, _ = synthetic.synthetic_model("pinhole", n_points=n_points, n_images=n_images, seed=0)
-    obs = observations(rec)
-    print(f"\nretriangulate: synthetic model, {n_images} images, {len(obs.point_ids):,} tracks, "
-          f"{len(obs.xy):,} observations")
-    angtri.retriangulate(rec, observations=obs)  # warm
-    ours = best_of(lambda: angtri.retriangulate(rec), 2)
-    opts = pycolmap.EstimateTriangulationOptions()
-    opts.min_tri_angle, opts.ransac.max_error = math.radians(1.5), math.radians(2.0)
-    cams = {i: rec.cameras[rec.images[i].camera_id] for i in rec.images}
-    poses = {i: rec.images[i].cam_from_world() for i in rec.images}
-
-    def colmap():
-        o = observations(rec)
-        for k in range(len(o.point_ids)):
-            s, e = o.ptr[k], o.ptr[k + 1]
-            ids = o.image_ids[s:e]
-            pycolmap.estimate_triangulation(o.xy[s:e], [poses[i] for i in ids], [cams[i] for i in ids], opts)
-    theirs = best_of(colmap, 1)
-    print(f"  angtri.retriangulate      {ours:6.2f} s")
-    print(f"  estimate_triangulation    {theirs:6.2f} s   (ratio {theirs / ours:.2f}x)")
-
-
 if __name__ == "__main__":
     kernels()
-    tracks()

@@ -99,8 +99,8 @@ def test_refinement_lowers_reprojection_error():
 def test_pair_cap_is_deterministic_and_spreads_observations():
     rec, _ = synthetic_model("pinhole", n_points=50, n_images=8, seed=6)
     obs = observations(rec)
-    a1, b1, t1 = _hypotheses(obs, 5)
-    a2, b2, t2 = _hypotheses(obs, 5)
+    a1, b1, t1, _ = _hypotheses(obs, 5)
+    a2, b2, t2, _ = _hypotheses(obs, 5)
     np.testing.assert_array_equal(a1, a2)
     np.testing.assert_array_equal(b1, b2)
     L = obs.track_lengths
