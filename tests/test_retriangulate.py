@@ -125,3 +125,76 @@ def test_outlier_observation_is_rejected():
     assert r.tracks.kept[k]
     assert not r.tracks.inlier[o]
     assert np.linalg.norm(r.tracks.points[k] - gt[int(obs.point_ids[k])]) < 0.1
+
+
+def _two_camera_model(seed=3):
+    """Points seen by images of two different camera models, with gaps in
+    the point ids."""
+    rng = np.random.default_rng(seed)
+    rec = pycolmap.Reconstruction()
+    cams = [pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 400.0, 640, 480),
+            pycolmap.Camera.create_from_model_name(2, "OPENCV", 500.0, 800, 600)]
+    cams[1].params = [500.0, 510.0, 400.0, 300.0, 0.01, -0.02, 0.001, 0.002]
+    for cam in cams:
+        rec.add_camera_with_trivial_rig(cam)
+    X = rng.normal(0, 1, (60, 3)) + (0, 0, 6)
+    for i in range(1, 5):
+        cam = cams[i % 2]
+        R = angtri.synthetic.rotation(rng.normal(0, 0.05, 3))
+        t = -R @ np.array([i - 2.5, rng.normal(0, 0.1), 0.0])
+        uv = np.asarray(cam.img_from_cam(X @ R.T + t))
+        img = pycolmap.Image(name=f"{i}.png", keypoints=uv, camera_id=cam.camera_id, image_id=i)
+        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+    for k in range(len(X)):
+        els = [pycolmap.TrackElement(i, k) for i in range(1, 5) if (k + i) % 5]
+        rec.add_point3D(X[k], pycolmap.Track(els), np.array([k, 2 * k, 3 * k], np.uint8))
+    for pid in (3, 10, 11):
+        rec.delete_point3D(pid)
+    return rec
+
+
+def test_observations_match_pycolmap_objects():
+    rec = _two_camera_model()
+    obs = observations(rec)
+    assert list(obs.point_ids) == sorted(rec.points3D)
+    for k, pid in enumerate(obs.point_ids):
+        p = rec.points3D[int(pid)]
+        rows = slice(obs.ptr[k], obs.ptr[k + 1])
+        els = p.track.elements
+        assert [(e.image_id, e.point2D_idx) for e in els] == \
+            list(zip(obs.image_ids[rows], obs.point2D_idx[rows]))
+        np.testing.assert_allclose(obs.xyz[k], p.xyz)
+        np.testing.assert_array_equal(obs.rgb[k], p.color)
+        for e, o in zip(els, range(obs.ptr[k], obs.ptr[k + 1])):
+            img = rec.images[e.image_id]
+            xy = img.points2D[e.point2D_idx].xy
+            np.testing.assert_allclose(obs.xy[o], xy)
+            assert obs.camera_ids[o] == img.camera_id
+            ray = np.asarray(img.camera.cam_ray_from_img(xy)).ravel()
+            np.testing.assert_allclose(obs.rays[o], ray / np.linalg.norm(ray), atol=1e-12)
+            Rw = np.asarray(img.cam_from_world().rotation.matrix())
+            np.testing.assert_allclose(obs.dirs[o], Rw.T @ obs.rays[o], atol=1e-12)
+            np.testing.assert_allclose(obs.centres[o], img.projection_center(), atol=1e-12)
+    # noise-free model: every track comes back on its point
+    r = angtri.retriangulate(rec)
+    truth = np.array([rec.points3D[int(p)].xyz for p in r.point_ids])
+    assert len(r.point_ids) == len(obs.point_ids)
+    np.testing.assert_allclose(r.points, truth, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["pinhole", "fisheye", "equirect"])
+def test_pixel_metric_is_first_order_reprojection_error(kind):
+    from angtri.cameras import pixel_metric
+    rec, gt = synthetic_model(kind, n_points=150, n_images=4, seed=2)
+    obs = observations(rec)
+    G = pixel_metric(rec, obs).astype(np.float64)
+    # points on each observation's own ray, nudged by ~0.3 px worth of angle
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(3, 6, len(obs.dirs))
+    X = obs.centres + depth[:, None] * obs.dirs + rng.normal(0, 2e-3, (len(obs.dirs), 3))
+    v = X - obs.centres
+    first_order = np.sqrt((np.einsum("mij,mj->mi", G, v) ** 2).sum(1)) / np.einsum("mi,mi->m", obs.dirs, v)
+    exact = reprojection_errors(rec, obs, X, track_of=np.arange(len(X)))
+    ok = np.isfinite(exact)
+    assert ok.mean() > 0.95
+    np.testing.assert_allclose(first_order[ok], exact[ok], rtol=0.02, atol=1e-3)
