@@ -165,18 +165,21 @@ def _correct_l1(m):
 def _correct_linf(m):
     """Lemma 4: the plane at equal angle to both rays, the better of two.
 
-    m0^ +- m1^ is taken as m0 |m1| +- m1 |m0| (the same directions).
+    Its normal is (m0^ +- m1^) x t, the sign that gives the longer normal.
+    With a = m0 x t and b = m1 x t that normal is a/|m0| +- b/|m1|, which
+    points along |m1|^2 a +- |m0||m1| b (one square root, no division), and
+    |a/|m0| + b/|m1||^2 - |a/|m0| - b/|m1||^2 has the sign of a . b, so no
+    second candidate is built.
     """
     m00, m01, m02, m10, m11, m12, t0, t1, t2 = m
-    r0 = math.sqrt(_dot(m00, m01, m02, m00, m01, m02))
-    r1 = math.sqrt(_dot(m10, m11, m12, m10, m11, m12))
-    p0, p1, p2 = m00 * r1, m01 * r1, m02 * r1
-    q0, q1, q2 = m10 * r0, m11 * r0, m12 * r0
-    a0, a1, a2 = _cross(p0 + q0, p1 + q1, p2 + q2, t0, t1, t2)
-    b0, b1, b2 = _cross(p0 - q0, p1 - q1, p2 - q2, t0, t1, t2)
-    if _dot(a0, a1, a2, a0, a1, a2) < _dot(b0, b1, b2, b0, b1, b2):
-        a0, a1, a2 = b0, b1, b2
-    return _project2(m00, m01, m02, m10, m11, m12, a0, a1, a2)
+    a0, a1, a2 = _cross(m00, m01, m02, t0, t1, t2)
+    b0, b1, b2 = _cross(m10, m11, m12, t0, t1, t2)
+    n1 = _dot(m10, m11, m12, m10, m11, m12)
+    r = math.sqrt(_dot(m00, m01, m02, m00, m01, m02) * n1)
+    if _dot(a0, a1, a2, b0, b1, b2) < 0.0:
+        r = -r
+    return _project2(m00, m01, m02, m10, m11, m12,
+                     n1 * a0 + r * b0, n1 * a1 + r * b1, n1 * a2 + r * b2)
 
 
 @njit(**_INLINE)
