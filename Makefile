@@ -31,7 +31,12 @@ reconstruct: install
 	$(BIN)/angtri retriangulate data_fixtures/pinhole_model -o $(OUT)/pinhole --overwrite
 	$(BIN)/angtri retriangulate data_fixtures/fisheye_model -o $(OUT)/fisheye --overwrite
 	$(BIN)/angtri retriangulate data_fixtures/equirect_model -o $(OUT)/equirect --overwrite
-	@echo "outputs: $(OUT)/pinhole $(OUT)/fisheye $(OUT)/equirect (points.ply, sparse/, report.json, report.html)"
+	$(BIN)/angtri pair data_fixtures/pair_fisheye/image0.jpg data_fixtures/pair_fisheye/image1.jpg \
+	  --pose data_fixtures/pair_fisheye/pose.json -o $(OUT)/pair_fisheye --overwrite
+	$(BIN)/angtri pair data_fixtures/pair_equirect/image0.jpg data_fixtures/pair_equirect/image1.jpg \
+	  --pose data_fixtures/pair_equirect/pose.json -o $(OUT)/pair_equirect --overwrite
+	@echo "retriangulate outputs: $(OUT)/pinhole $(OUT)/fisheye $(OUT)/equirect (points.ply, sparse/, report.json, report.html)"
+	@echo "pair outputs: $(OUT)/pair_fisheye $(OUT)/pair_equirect (points.ply, report.json, report.html)"
 
 bench: install
 	$(BIN)/python benchmarks/bench_kernels.py

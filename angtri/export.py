@@ -13,6 +13,8 @@ def write_ply(path, xyz, rgb, **fields):
     """Binary little-endian PLY: x, y, z (float64), red, green, blue (uchar)
     and each extra field as one scalar property (float32, or int32 for
     integer arrays). Readable by Open3D, trimesh, MeshLab and CloudCompare."""
+    if len(xyz) == 0:
+        raise ValueError("no points to write: every track or match was discarded")
     pcd = o3d.t.geometry.PointCloud()
     pcd.point.positions = o3d.core.Tensor(np.ascontiguousarray(xyz, dtype=np.float64))
     pcd.point.colors = o3d.core.Tensor(np.ascontiguousarray(rgb, dtype=np.uint8))

@@ -200,3 +200,94 @@ def strip_model(n_points=100_000, n_images=200, seed=0, sigma=1.0):
                               np.array([200, 120, 40], np.uint8))
         gt[pid] = X[k]
     return rec, gt
+
+
+# --- rendered image pairs of a textured room (fisheye and 360 fixtures) -------
+
+ROOM = np.array([2.0, 1.5, 2.5])  # half sizes of the box the cameras stand in
+
+
+def room_hit(centres, dirs, half=ROOM):
+    """Distance along unit rays `dirs` from `centres` (inside the box
+    [-half, half]) to the wall they hit, and the axis of that wall."""
+    d = np.where(np.abs(dirs) < 1e-15, 1e-15, dirs)
+    far = np.maximum((-half - centres) / d, (half - centres) / d)  # exit per axis
+    axis = np.argmin(far, axis=1)
+    return far[np.arange(len(far)), axis], axis
+
+
+def room_textures(seed=0, size=1024):
+    """Six colour textures (one per wall) full of blobs and corners."""
+    import cv2
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(6):
+        img = np.zeros((size, size, 3), np.float32)
+        for sigma, w in ((3, 0.35), (9, 0.45), (27, 0.6)):
+            noise = rng.normal(0, 1, (size, size, 3)).astype(np.float32)
+            img += w * cv2.GaussianBlur(noise, (0, 0), sigma) * sigma
+        img = (img - img.mean()) / img.std() * 40 + 128
+        for _ in range(250):
+            c = tuple(int(v) for v in rng.integers(0, 256, 3))
+            x, y = (int(v) for v in rng.integers(0, size, 2))
+            r = int(rng.integers(6, 40))
+            if rng.random() < 0.5:
+                cv2.circle(img, (x, y), r, c, -1, cv2.LINE_AA)
+            else:
+                cv2.rectangle(img, (x - r, y - r // 2), (x + r, y + r // 2), c, -1, cv2.LINE_AA)
+        out.append(np.clip(img, 0, 255).astype(np.float32))
+    return out
+
+
+def render_room(cam, R, t, textures, half=ROOM, supersample=2):
+    """BGR uint8 image of the textured room seen by pycolmap camera `cam`
+    with cam_from_world (R, t), box-filtered from supersample^2 rays per
+    pixel. Rays come from `cameras.cam_rays`, as angtri reads them."""
+    import cv2
+    from .cameras import cam_rays
+    s = supersample
+    u, v = np.meshgrid((np.arange(cam.width * s) + 0.5) / s, (np.arange(cam.height * s) + 0.5) / s)
+    rays = cam_rays(cam, np.column_stack([u.ravel(), v.ravel()]))
+    dirs = rays @ R                                  # R^T ray, row-wise
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    c = -R.T @ t
+    dist, axis = room_hit(np.broadcast_to(c, dirs.shape), dirs, half)
+    p = c + dist[:, None] * dirs
+    side = np.sign(p[np.arange(len(p)), axis]) > 0
+    out = np.zeros((len(p), 3), np.float32)
+    size = textures[0].shape[0]
+    for a in range(3):
+        o = [k for k in range(3) if k != a]
+        for sgn in (False, True):
+            sel = (axis == a) & (side == sgn)
+            if not sel.any():
+                continue
+            tx = ((p[sel, o[0]] / half[o[0]] + 1) / 2 * (size - 1)).astype(np.float32)
+            ty = ((p[sel, o[1]] / half[o[1]] + 1) / 2 * (size - 1)).astype(np.float32)
+            n, cols = len(tx), 1024  # remap wants maps under 32767 rows
+            pad = (-n) % cols
+            mx, my = (np.append(m, np.zeros(pad, np.float32)).reshape(-1, cols) for m in (tx, ty))
+            out[sel] = cv2.remap(textures[2 * a + sgn], mx, my, cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_REFLECT).reshape(-1, 3)[:n]
+    img = out.reshape(cam.height, s, cam.width, s, 3).mean(axis=(1, 3))
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
+PAIR_KINDS = {
+    # kind: (camera model, width, height, params)
+    "fisheye": ("OPENCV_FISHEYE", 512, 512, [140.0, 140.0, 256.0, 256.0, 0.02, 0.0, 0.0, 0.0]),
+    "equirect": ("EQUIRECTANGULAR", 1024, 512, [1024.0, 512.0]),
+}
+
+
+def room_pair(kind, seed=0):
+    """(camera, (R0, t0), (R1, t1)) of a rendered pair: two cameras 0.5 apart
+    inside the room, the second turned a little."""
+    import pycolmap
+    model, w, h, params = PAIR_KINDS[kind]
+    cam = pycolmap.Camera.create_from_model_name(1, model, 1.0, w, h)
+    cam.params = params
+    R0 = rotation([0.0, 0.3, 0.0])
+    R1 = rotation([0.05, 0.15, -0.08])
+    c0, c1 = np.array([-0.25, 0.1, -0.3]), np.array([0.25, 0.0, -0.2])
+    return cam, (R0, -R0 @ c0), (R1, -R1 @ c1)

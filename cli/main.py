@@ -19,6 +19,20 @@ def _positive_int(s):
     return v
 
 
+def _positive_float(s):
+    v = float(s)
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError("must be a positive number")
+    return v
+
+
+def _ratio(s):
+    v = float(s)
+    if not (0 < v <= 1):
+        raise argparse.ArgumentTypeError("must be in (0, 1]")
+    return v
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="angtri", description=(
         "Closed-form optimal two-view triangulation on angular errors "
@@ -44,6 +58,38 @@ def build_parser():
     r.add_argument("--images", metavar="DIR", help="image folder: colour points from the images")
     r.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+
+    q = sub.add_parser("pair", help="match and triangulate two images with known cameras and pose",
+                       description="Detect features in two images with known cameras and relative pose, "
+                       "match them along the epipolar planes (any camera model), triangulate with the "
+                       "chosen method and the discard rules, and write points.ply, report.json and "
+                       "report.html into --output. POSE.json: {\"camera0\": {\"model\", \"width\", "
+                       "\"height\", \"params\"}, \"camera1\": {...} (optional), \"R\": 3x3, \"t\": 3} "
+                       "with x1 = R x0 + t; points come out in camera 0's frame, in the units of t.")
+    q.add_argument("image0", metavar="IMG0", help="first image (camera 0)")
+    q.add_argument("image1", metavar="IMG1", help="second image (camera 1)")
+    src = q.add_mutually_exclusive_group(required=True)
+    src.add_argument("--pose", metavar="POSE.json", help="cameras and relative pose (see above)")
+    src.add_argument("--model", metavar="MODEL_DIR", help="COLMAP model holding both images (by file "
+                     "name): cameras and poses from it, points in its world frame")
+    q.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder (created whole, or not at all)")
+    q.add_argument("--method", choices=("l1", "l2", "linf", "midpoint"), default="l1",
+                   help="two-view method (default: l1)")
+    q.add_argument("--features", choices=("sift", "orb", "akaze", "brisk"), default="sift",
+                   help="OpenCV detector and descriptor (default: sift)")
+    q.add_argument("--max-features", type=_positive_int, default=8192, metavar="N",
+                   help="keypoints per image, strongest first (default: 8192, as COLMAP)")
+    q.add_argument("--max-error", type=_positive_deg, default=2.0, metavar="DEG",
+                   help="max angular error of a ray, degrees (default: 2)")
+    q.add_argument("--min-parallax", type=_positive_deg, default=1.5, metavar="DEG",
+                   help="min triangulation angle, degrees (default: 1.5)")
+    q.add_argument("--epipolar-px", type=_positive_float, default=2.0, metavar="PX",
+                   help="matching tolerance: how far (in pixels at the image centre) a ray may "
+                   "be moved to meet the other's epipolar plane (default: 2)")
+    q.add_argument("--ratio", type=_ratio, default=0.7, metavar="R",
+                   help="Lowe's ratio test against the second-best epipolar candidate (default: 0.7, stricter than Lowe's image-wide 0.8 because fewer keypoints compete)")
+    q.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    q.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
     return p
 
 
@@ -92,10 +138,33 @@ def cmd_retriangulate(a):
         print(f"wrote {a.output}/points.ply, sparse/, report.json, report.html")
 
 
+def cmd_pair(a):
+    from ..pair import run_pair
+    step, close = _progress(a.quiet, 5)
+    try:
+        rep = run_pair(a.image0, a.image1, a.output, a.pose, a.model, a.method, a.features,
+                       a.max_error, a.min_parallax, a.epipolar_px, a.ratio, a.max_features,
+                       a.overwrite, step)
+    finally:
+        close()
+    if not a.quiet:
+        c = rep["counts"]
+        print(f"method {rep['method']}: {c['keypoints']['image0']} / {c['keypoints']['image1']} keypoints, "
+              f"{c['candidate_matches']} matches, kept {c['kept']}"
+              + (" (discarded: " + ", ".join(f"{k} {v}" for k, v in c["discarded"].items()) + ")"
+                 if c["discarded"] else ""))
+        a_, r_ = rep["angular_error_deg"], rep["reprojection_error_px"]
+        if a_["mean"] is not None:
+            print(f"error: angular mean {a_['mean']:.4f}° median {a_['median']:.4f}°;"
+                  f" reprojection mean {r_['mean']:.3f} px median {r_['median']:.3f} px")
+        print("time: " + ", ".join(f"{k} {v:.2f}s" for k, v in rep["timing_s"].items()))
+        print(f"wrote {a.output}/points.ply, report.json, report.html ({rep['frame']} frame)")
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
-        {"retriangulate": cmd_retriangulate}[args.command](args)
+        {"retriangulate": cmd_retriangulate, "pair": cmd_pair}[args.command](args)
     except KeyboardInterrupt:
         print("angtri: interrupted", file=sys.stderr)
         return 130

@@ -1,16 +1,28 @@
-"""Regenerate the bundled fixtures: small synthetic COLMAP models (text) with
-ground truth. Run `make fixtures` (or this file) from the repository root."""
+"""Regenerate the bundled fixtures from scratch. Run `make fixtures` (or this
+file) from the repository root.
+
+- {pinhole,fisheye,equirect}_model/: small synthetic COLMAP models (text)
+  with ground_truth.txt, for `angtri retriangulate`;
+- pair_{fisheye,equirect}/: a rendered image pair of a textured box room
+  (OPENCV_FISHEYE with a 220-degree field of view, EQUIRECTANGULAR 360),
+  pose.json for `angtri pair`, and scene.json with the room and camera 0's
+  pose, the geometry the pair is checked against.
+"""
+import json
 from pathlib import Path
 
 import angtri  # noqa: F401  (loads zlib before pycolmap)
-from angtri.synthetic import synthetic_model
+import cv2
+import numpy as np
+
+from angtri import synthetic
 
 HERE = Path(__file__).resolve().parent
 
 
-def main():
+def models():
     for kind in ("pinhole", "fisheye", "equirect"):
-        rec, gt = synthetic_model(kind, n_points=300, n_images=6, seed=1)
+        rec, gt = synthetic.synthetic_model(kind, n_points=300, n_images=6, seed=1)
         out = HERE / f"{kind}_model"
         out.mkdir(exist_ok=True)
         rec.write_text(str(out))
@@ -21,5 +33,26 @@ def main():
         print(f"{out}: {rec.num_images()} images, {rec.num_points3D()} points")
 
 
+def pairs():
+    textures = synthetic.room_textures(seed=5)
+    for kind in synthetic.PAIR_KINDS:
+        cam, (R0, t0), (R1, t1) = synthetic.room_pair(kind)
+        out = HERE / f"pair_{kind}"
+        out.mkdir(exist_ok=True)
+        for name, (R, t) in (("image0.jpg", (R0, t0)), ("image1.jpg", (R1, t1))):
+            cv2.imwrite(str(out / name), synthetic.render_room(cam, R, t, textures),
+                        [cv2.IMWRITE_JPEG_QUALITY, 92])
+        R, t = R1 @ R0.T, t1 - R1 @ R0.T @ t0
+        camera = {"model": cam.model_name, "width": cam.width, "height": cam.height,
+                  "params": [float(p) for p in cam.params]}
+        (out / "pose.json").write_text(json.dumps(
+            {"camera0": camera, "R": R.tolist(), "t": t.tolist()}, indent=1) + "\n")
+        (out / "scene.json").write_text(json.dumps(
+            {"room_half_size": synthetic.ROOM.tolist(), "cam0_from_world": {"R": R0.tolist(), "t": t0.tolist()},
+             "note": "box room [-h, h]^3; points of angtri pair are in camera 0's frame"}, indent=1) + "\n")
+        print(f"{out}: {cam.model_name} {cam.width}x{cam.height} pair")
+
+
 if __name__ == "__main__":
-    main()
+    models()
+    pairs()

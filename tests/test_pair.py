@@ -1,0 +1,233 @@
+"""`angtri pair` against ground-truth geometry: Middlebury disparity,
+Fountain-P11 cameras, the Lund door model, and rendered fisheye / 360 pairs."""
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+import angtri
+from angtri import synthetic
+from angtri.pair import epipolar_match
+from conftest import FIXTURES
+
+
+def run(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "angtri.cli.main", "pair", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def points(out):
+    pcd = o3d.t.io.read_point_cloud(str(out / "points.ply"))
+    return {k: pcd.point[k].numpy() for k in ("positions", "colors", "error", "parallax", "u0", "v0")}
+
+
+def read_pfm(path):
+    with open(path, "rb") as f:
+        assert f.readline().strip() == b"Pf"
+        w, h = map(int, f.readline().split())
+        scale = float(f.readline())
+        data = np.fromfile(f, "<f4" if scale < 0 else ">f4").reshape(h, w)
+    return data[::-1]  # PFM rows run bottom to top
+
+
+def test_middlebury_depth_against_ground_truth_disparity(realdata, tmp_path):
+    d = realdata / "middlebury2014_Q" / "Adirondack"
+    calib = dict(line.split("=", 1) for line in (d / "calib.txt").read_text().splitlines() if "=" in line)
+    K0, K1 = (np.array(calib[k].strip("[]").replace(";", " ").split(), float).reshape(3, 3)
+              for k in ("cam0", "cam1"))
+    w, h, b, doffs = int(calib["width"]), int(calib["height"]), float(calib["baseline"]), float(calib["doffs"])
+
+    def cam(K):  # Middlebury pixel centres are integers, COLMAP's are at +0.5
+        return {"model": "PINHOLE", "width": w, "height": h,
+                "params": [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]}
+    pose = tmp_path / "pose.json"
+    pose.write_text(json.dumps({"camera0": cam(K0), "camera1": cam(K1),
+                                "R": np.eye(3).tolist(), "t": [-b, 0, 0]}))
+    out = tmp_path / "out"
+    p = run(d / "im0.png", d / "im1.png", "--pose", pose, "-o", out, "-q")
+    assert p.returncode == 0, p.stderr
+    pts = points(out)
+    X = pts["positions"]
+    # the ground truth at the keypoint's pixel of image 0
+    u, v = pts["u0"].ravel(), pts["v0"].ravel()
+    disp = read_pfm(d / "disp0GT.pfm")[np.floor(v).astype(int), np.floor(u).astype(int)]
+    ok = np.isfinite(disp)
+    z_true = b * K0[0, 0] / (disp[ok] + doffs)
+    rel = np.abs(X[ok, 2] - z_true) / z_true
+    assert ok.sum() >= 400
+    assert np.median(rel) <= 0.005
+    assert np.mean(rel > 0.05) <= 0.05
+    # the point lies on the keypoint's ray of camera 0
+    np.testing.assert_allclose(X[:, 0] / X[:, 2] * K0[0, 0] + K0[0, 2] + 0.5, u, atol=0.5)
+    rep = json.loads((out / "report.json").read_text())
+    c = rep["counts"]
+    assert c["kept"] == len(X) and c["kept"] + sum(c["discarded"].values()) == c["candidate_matches"]
+    assert set(c["keypoints"]) == {"image0", "image1"}
+
+
+def _fountain_camera(d, i):
+    v = np.array((d / "gt_dense_cameras" / f"{i:04d}.jpg.camera").read_text().split(), float)
+    K, Rwc, C = v[:9].reshape(3, 3), v[12:21].reshape(3, 3), v[21:24]
+    U, _, Vt = np.linalg.svd(Rwc)  # printed to 6 digits: back onto SO(3)
+    R = (U @ Vt).T
+    return K, R, -R @ C
+
+
+def _fountain_pose(d, a, b, path):
+    K, R0, t0 = _fountain_camera(d, a)
+    _, R1, t1 = _fountain_camera(d, b)
+    R = R1 @ R0.T
+    cam = {"model": "PINHOLE", "width": 3072, "height": 2048,
+           "params": [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]}
+    path.write_text(json.dumps({"camera0": cam, "R": R.tolist(), "t": (t1 - R @ t0).tolist()}))
+    return path
+
+
+def test_fountain_pairs_agree_with_each_other(realdata, tmp_path):
+    """Two pairs sharing image 4, each with its own ground-truth pose, must put
+    a keypoint of image 4 at the same 3D point."""
+    d = realdata / "strecha_fountain-P11"
+    res = []
+    for other in (5, 6):
+        out = tmp_path / f"out{other}"
+        p = run(d / "images" / "0004.jpg", d / "images" / f"{other:04d}.jpg",
+                "--pose", _fountain_pose(d, 4, other, tmp_path / f"p{other}.json"), "-o", out, "-q")
+        assert p.returncode == 0, p.stderr
+        res.append(points(out))
+        assert len(res[-1]["positions"]) >= 2000
+    key = [{(round(float(u), 3), round(float(v), 3)): x for u, v, x in
+            zip(r["u0"].ravel(), r["v0"].ravel(), r["positions"])} for r in res]
+    common = sorted(set(key[0]) & set(key[1]))
+    assert len(common) >= 500
+    a, b = (np.array([k[c] for c in common]) for k in key)
+    rel = np.linalg.norm(a - b, axis=1) / np.linalg.norm(a, axis=1)
+    assert np.median(rel) < 0.005
+
+
+def test_lund_model_pair_lands_on_the_model(realdata, tmp_path):
+    from scipy.spatial import cKDTree
+    import pycolmap
+    d = realdata / "lund_door_colmap"
+    model = d / "colmap_ground_truth"
+    out = tmp_path / "out"
+    p = run(d / "images" / "DSC_0003.JPG", d / "images" / "DSC_0005.JPG", "--model", model, "-o", out, "-q")
+    assert p.returncode == 0, p.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frame"] == "world"
+    X = points(out)["positions"]
+    rec = pycolmap.Reconstruction()
+    rec.read_text(str(model))
+    ref = np.array([q.xyz for q in rec.points3D.values()])
+    dist, _ = cKDTree(ref).query(X)
+    extent = np.linalg.norm(np.percentile(ref, 95, 0) - np.percentile(ref, 5, 0))
+    assert len(X) >= 1000
+    assert np.median(dist) < 0.005 * extent
+
+
+@pytest.mark.parametrize("kind", ["fisheye", "equirect"])
+def test_rendered_wide_angle_pair(tmp_path, kind):
+    d = FIXTURES / f"pair_{kind}"
+    out = tmp_path / "out"
+    p = run(d / "image0.jpg", d / "image1.jpg", "--pose", d / "pose.json", "-o", out, "-q")
+    assert p.returncode == 0, p.stderr
+    scene = json.loads((d / "scene.json").read_text())
+    R0, t0 = (np.array(scene["cam0_from_world"][k]) for k in ("R", "t"))
+    X0 = points(out)["positions"]
+    c0 = -R0.T @ t0
+    v = (X0 - t0) @ R0 - c0
+    dist = np.linalg.norm(v, axis=1)
+    truth, _ = synthetic.room_hit(np.broadcast_to(c0, v.shape), v / dist[:, None],
+                                  np.array(scene["room_half_size"]))
+    rel = np.abs(dist - truth) / truth
+    off_axis = np.degrees(np.arctan2(np.linalg.norm(X0[:, :2], axis=1), X0[:, 2]))
+    assert len(X0) >= 1000
+    assert np.median(rel) < 0.01 and np.mean(rel > 0.1) < 0.01
+    back = off_axis > 90
+    assert back.sum() >= 300
+    assert np.median(rel[back]) < 0.01
+
+
+def test_epipolar_candidates_are_the_l1_correction():
+    """A pair is a candidate exactly when angtri's L1 triangulation moves a ray
+    by at most tol (and the point is in front), here with distinct descriptors
+    so each keypoint's only possible match is its own."""
+    rng = np.random.default_rng(4)
+    n, tol = 400, math.radians(0.5)
+    R, t = synthetic.rotation([0.1, -0.2, 0.05]), np.array([1.0, 0.2, -0.1])
+    X = synthetic.random_directions(n, rng) * rng.uniform(2, 6, (n, 1))
+    f0 = synthetic.perturb(X / np.linalg.norm(X, axis=1, keepdims=True), 0.6 * tol, rng)
+    x1 = X @ R.T + t
+    f1 = synthetic.perturb(x1 / np.linalg.norm(x1, axis=1, keepdims=True), 0.6 * tol, rng)
+    desc = np.eye(n, dtype=np.float32)
+    i0, i1, n_cand = epipolar_match(f0, f1, desc, desc, R, t, tol, ratio=1.0)
+    assert np.all(i0 == i1)
+    res = angtri.triangulate(f0, f1, R, t, "l1")
+    moved = res.errors.max(1)
+    margin = 1e-9
+    expect = (moved < tol - margin) & (res.status != angtri.Status.BEHIND)
+    found = np.zeros(n, bool)
+    found[i0] = True
+    clear = np.abs(moved - tol) > margin
+    assert np.array_equal(found[clear], expect[clear])
+    assert 0.2 < expect.mean() < 0.95  # both sides of the threshold are exercised
+
+
+# --- bad input -------------------------------------------------------------
+
+def _pose(tmp_path, **changes):
+    """The fisheye fixture's pose.json with some keys changed."""
+    d = json.loads((FIXTURES / "pair_fisheye" / "pose.json").read_text())
+    for k, v in changes.items():
+        if k.startswith("camera0_"):
+            d["camera0"][k[len("camera0_"):]] = v
+        else:
+            d[k] = v
+    p = tmp_path / "pose.json"
+    p.write_text(json.dumps(d))  # NaN is written as NaN, which json reads back
+    return p
+
+
+def _file(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+BAD = {  # case: tmp_path -> (image0 or None, pose or None)
+    "missing image": lambda tp: (tp / "nope.jpg", None),
+    "not an image": lambda tp: (_file(tp, "x.jpg", "hello"), None),
+    "malformed json": lambda tp: (None, _file(tp, "pose.json", "{camera0: ")),
+    "R not a rotation": lambda tp: (None, _pose(tp, R=[[1, 0, 0], [0, 1, 0], [0, 0, 1.001]])),
+    "R a reflection": lambda tp: (None, _pose(tp, R=[[1, 0, 0], [0, 1, 0], [0, 0, -1]])),
+    "t zero": lambda tp: (None, _pose(tp, t=[0, 0, 0])),
+    "t not finite": lambda tp: (None, _pose(tp, t=[float("nan"), 0, 0])),
+    "unknown camera model": lambda tp: (None, _pose(tp, camera0_model="PINHOLE_9000")),
+    "wrong number of params": lambda tp: (None, _pose(tp, camera0_params=[100.0, 100.0, 256.0])),
+    "image size not the camera's": lambda tp: (None, _pose(tp, camera0_width=640)),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_fails_cleanly(tmp_path, case):
+    image, pose = BAD[case](tmp_path)
+    d = FIXTURES / "pair_fisheye"
+    out = tmp_path / "out"
+    p = run(image or d / "image0.jpg", d / "image1.jpg", "--pose", pose or d / "pose.json",
+            "-o", out, timeout=60)
+    assert p.returncode != 0
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("angtri: error:"), p.stderr
+    assert "Traceback" not in p.stderr
+    assert not out.exists()
+
+
+def test_help_lists_the_options():
+    p = run("--help")
+    assert p.returncode == 0
+    for opt in ("--pose", "--model", "--method", "--features", "--max-error", "--min-parallax",
+                "--overwrite", "--output", "x1 = R x0 + t"):
+        assert opt in p.stdout
