@@ -90,6 +90,20 @@ def build_parser():
                    help="Lowe's ratio test against the second-best epipolar candidate (default: 0.7, stricter than Lowe's image-wide 0.8 because fewer keypoints compete)")
     q.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     q.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+
+    e = sub.add_parser("evaluate", help="reproduce the paper's evaluation (Tables 2 and 3, Fig. 5)",
+                       description="Run the synthetic protocol of Lee & Civera Sec. 9 (3 camera "
+                       "configurations x 8 distances x 5 noise levels, 2,500 points per cloud) and the real "
+                       "scenes when present, for ours (l1, l2, linf) and the baselines (midpoint, dlt, "
+                       "hs_l2, lindstrom); write evaluation.json, table2.md, table3.md and fig5.png.")
+    e.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder (created whole, or not at all)")
+    e.add_argument("--quick", action="store_true", help="850 points per cloud (102,000 problems) and a "
+                   "smaller speed run: a few minutes")
+    e.add_argument("--realdata", metavar="DIR", default=None,
+                   help="real scenes (default: $ANGTRI_REALDATA, else ../shared/realdata; skipped when absent)")
+    e.add_argument("--seed", type=int, default=0, help="random seed of the synthetic problems (default: 0)")
+    e.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    e.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
     return p
 
 
@@ -161,10 +175,34 @@ def cmd_pair(a):
         print(f"wrote {a.output}/points.ply, report.json, report.html ({rep['frame']} frame)")
 
 
+def cmd_evaluate(a):
+    import os
+    from pathlib import Path
+    from ..evaluate import OURS, OWN_CRITERION, run_evaluate
+    real = a.realdata or os.environ.get("ANGTRI_REALDATA") or "../shared/realdata"
+    if a.realdata and not Path(a.realdata).is_dir():
+        raise ValueError(f"{a.realdata}: no such folder")
+    progress = None
+    if not a.quiet:
+        from tqdm import tqdm
+
+        def progress(items):
+            return tqdm(items, desc="synthetic clouds", unit="cloud", file=sys.stderr, leave=False, disable=None)
+    r = run_evaluate(a.output, a.quick, real if Path(real).is_dir() else None, a.overwrite, progress, a.seed)
+    if not a.quiet:
+        print(f"{r['problems']:,} synthetic problems; real: {', '.join(r['real']) or 'none found'}")
+        for m in OURS:
+            c = OWN_CRITERION[m]
+            print(f"  {m:<5} lowest in {c:<11} on {r['optimality'][c][m]:.4f}% of problems")
+        print("  speed (M points/s, one thread): " + ", ".join(
+            f"{m} {v / 1e6:.2f}" for m, v in r["speed"].items()))
+        print(f"wrote {a.output}/evaluation.json, table2.md, table3.md, fig5.png")
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
-        {"retriangulate": cmd_retriangulate, "pair": cmd_pair}[args.command](args)
+        {"retriangulate": cmd_retriangulate, "pair": cmd_pair, "evaluate": cmd_evaluate}[args.command](args)
     except KeyboardInterrupt:
         print("angtri: interrupted", file=sys.stderr)
         return 130

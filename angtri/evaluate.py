@@ -1,0 +1,417 @@
+"""`angtri evaluate`: the paper's evaluation (Sec. 9, Tables 2 and 3, Fig. 5)
+with the baselines, on the synthetic protocol and on the real scenes.
+
+Methods: ours ("l1", "l2", "linf") and the baselines "midpoint" (angtri),
+"dlt" (cv2.triangulatePoints), "hs_l2" (Hartley-Sturm: cv2.correctMatches,
+then the exact intersection of the corrected rays) and "lindstrom"
+(Lindstrom's niter2, `niter2` below, then the same intersection).
+
+Every criterion is evaluated on the 3D point a method returns, the same way
+for all methods: angles between each observed ray and the line from its
+centre to the point (a point behind a camera counts like its reflection
+through the centre, as its pixel projection does), pixel distances between
+each observation and the point's projection.
+"""
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import synthetic
+from .triangulate import triangulate_world
+
+METHODS = ("midpoint", "dlt", "hs_l2", "lindstrom", "l1", "l2", "linf")
+OURS = ("l1", "l2", "linf")
+CRITERIA = ("theta_l1", "theta_l2", "sin2_l2", "theta_linf", "pixel_l1", "pixel_l2", "pixel_linf")
+OWN_CRITERION = {"l1": "theta_l1", "l2": "sin2_l2", "linf": "theta_linf"}
+TIE = 1e-12
+# Table 3 of the paper (C++, one core of an i7-4810MQ): points per second.
+PAPER_SPEED = {"midpoint": 42e6, "hs_l2": 92e3, "lindstrom": 1.4e6, "l1": 29e6, "l2": 670e3, "linf": 14e6}
+# Table 2 of the paper (all datasets): percent lowest per criterion.
+PAPER_TABLE2 = {"theta_l1": {"l1": 100.0}, "theta_l2": {"l2": 99.9999, "hs_l2": 7e-5, "lindstrom": 5e-5},
+                "sin2_l2": {"l2": 100.0}, "theta_linf": {"linf": 100.0},
+                "pixel_l1": {"l1": 29.16, "hs_l2": 0.002, "lindstrom": 0.002},
+                "pixel_l2": {"hs_l2": 23.14, "lindstrom": 76.86}}
+
+
+# --- a problem set: two pinhole views with the same K -----------------------
+
+class Problems:
+    """N two-view problems: pixels u0, u1 (N, 2) of pinhole cameras with
+    intrinsics K (shared, or a pair (K0, K1)), cam_from_world poses (R, t),
+    the rays f0, f1 (N, 3) in the camera frames, and optionally the true
+    world points X."""
+
+    def __init__(self, u0, u1, K, pose0, pose1, X=None):
+        self.u0, self.u1 = np.asarray(u0, float), np.asarray(u1, float)
+        K = np.asarray(K, float)
+        self.Ks = (K, K) if K.ndim == 2 else (K[0], K[1])
+        self.poses = [tuple(np.asarray(a, float) for a in pose0), tuple(np.asarray(a, float) for a in pose1)]
+        self.f0, self.f1 = (self.rays(k, u) for k, u in ((0, self.u0), (1, self.u1)))
+        self.X = X
+
+    def rays(self, k, u):
+        return np.column_stack([u, np.ones(len(u))]) @ np.linalg.inv(self.Ks[k]).T
+
+    def __len__(self):
+        return len(self.u0)
+
+    def fundamental(self):
+        (R0, t0), (R1, t1) = self.poses
+        R = R1 @ R0.T
+        t = t1 - R @ t0
+        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        return np.linalg.inv(self.Ks[1]).T @ tx @ R @ np.linalg.inv(self.Ks[0])   # u1^T F u0 = 0
+
+
+def niter2(u0, u1, F):
+    """Lindstrom's niter2 ("Triangulation made easy", CVPR 2010): the
+    pixel-L2 optimal correction (u0', u1') with u1'^T F u0' = 0, by two
+    iterations, each one a closed-form step along the current gradient of the
+    epipolar constraint. In Lindstrom's notation x = u1, x' = u0, E = F."""
+    x = np.column_stack([u1, np.ones(len(u1))])
+    xp = np.column_stack([u0, np.ones(len(u0))])
+    E2 = F[:2, :2]                                     # S E S^T
+    n = (xp @ F.T)[:, :2]                              # S E x'
+    n_ = (x @ F)[:, :2]                                # S E^T x
+    a = np.einsum("ni,ij,nj->n", n, E2, n_)
+    b = 0.5 * ((n * n).sum(1) + (n_ * n_).sum(1))
+    c = np.einsum("ni,ij,nj->n", x, F, xp)
+    d = np.sqrt(b * b - a * c)
+    lam = c / (b + d)
+    dx, dx_ = lam[:, None] * n, lam[:, None] * n_
+    n = n - dx_ @ E2.T
+    n_ = n_ - dx @ E2
+    lam = lam * 2 * d / ((n * n).sum(1) + (n_ * n_).sum(1))
+    return u0 - lam[:, None] * n_, u1 - lam[:, None] * n
+
+
+def hartley_sturm(u0, u1, F):
+    """cv2.correctMatches, isolating the problems on which OpenCV's
+    polynomial solver gives up (their corrections are NaN)."""
+    import cv2
+    out0, out1 = np.full_like(u0, np.nan), np.full_like(u1, np.nan)
+
+    def solve(rows):
+        try:
+            a, b = cv2.correctMatches(F, u0[rows][None], u1[rows][None])
+            out0[rows], out1[rows] = a[0], b[0]
+        except cv2.error:
+            if len(rows) > 1:
+                solve(rows[:len(rows) // 2])
+                solve(rows[len(rows) // 2:])
+    solve(np.arange(len(u0)))
+    return out0, out1
+
+
+def points(P: Problems, method):
+    """World points of `method` on the problems."""
+    import cv2
+    (R0, t0), (R1, t1) = P.poses
+    if method in ("midpoint",) + OURS:
+        return triangulate_world(P.f0, P.f1, P.poses[0], P.poses[1], method).points
+    if method == "dlt":
+        X = cv2.triangulatePoints(P.Ks[0] @ np.column_stack([R0, t0]), P.Ks[1] @ np.column_stack([R1, t1]),
+                                  P.u0.T.copy(), P.u1.T.copy())
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (X[:3] / X[3]).T
+    F = P.fundamental()
+    a, b = hartley_sturm(P.u0, P.u1, F) if method == "hs_l2" else niter2(P.u0, P.u1, F)
+    g0, g1 = P.rays(0, a), P.rays(1, b)
+    # the corrected rays meet: their closest points coincide
+    return triangulate_world(np.nan_to_num(g0), np.nan_to_num(g1), P.poses[0], P.poses[1],
+                             "midpoint").points + np.where(np.isfinite(a[:, :1]), 0.0, np.nan)
+
+
+def errors(P: Problems, X):
+    """Angular (radians, to the line) and pixel errors (N, 2) of points X."""
+    th, px = np.empty((len(X), 2)), np.empty((len(X), 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k, ((R, t), f, u, K) in enumerate(zip(P.poses, (P.f0, P.f1), (P.u0, P.u1), P.Ks)):
+            xc = X @ R.T + t
+            th[:, k] = np.arctan2(np.linalg.norm(np.cross(f, xc), axis=1), np.abs((f * xc).sum(1)))
+            uv = xc[:, :2] / xc[:, 2:] @ K[:2, :2].T + K[:2, 2]
+            px[:, k] = np.linalg.norm(uv - u, axis=1)
+    return th, px
+
+
+def criteria(th, px):
+    s = np.sin(th)
+    return {"theta_l1": th.sum(1), "theta_l2": (th * th).sum(1), "sin2_l2": (s * s).sum(1),
+            "theta_linf": th.max(1), "pixel_l1": px.sum(1), "pixel_l2": (px * px).sum(1),
+            "pixel_linf": px.max(1)}
+
+
+def lowest(values):
+    """{method: bool (N,)}: which methods are lowest (ties within TIE
+    relative count for every tied method; NaN is never lowest)."""
+    V = np.stack([values[m] for m in values])
+    best = np.nanmin(np.where(np.isfinite(V), V, np.nan), axis=0)
+    win = V <= best + TIE * np.abs(best)
+    return {m: win[i] for i, m in enumerate(values)}
+
+
+class Tally:
+    """Accumulates, per criterion and method, on how many problems it is lowest."""
+
+    def __init__(self):
+        self.n = 0
+        self.wins = {c: {m: 0 for m in METHODS} for c in CRITERIA}
+        self.misses = {m: [] for m in OURS}   # problems where ours is not lowest in its own criterion
+
+    def add(self, crit, tag=None):
+        n = len(next(iter(next(iter(crit.values())).values())))
+        self.n += n
+        for c in CRITERIA:
+            w = lowest({m: crit[m][c] for m in METHODS})
+            for m in METHODS:
+                self.wins[c][m] += int(w[m].sum())
+        for m in OURS:
+            c = OWN_CRITERION[m]
+            w = lowest({k: crit[k][c] for k in METHODS})[m]
+            for i in np.flatnonzero(~w)[:20]:
+                others = {k: float(crit[k][c][i]) for k in METHODS}
+                self.misses[m].append({"problem": tag, "index": int(i), "values": others})
+
+    def percent(self):
+        return {c: {m: 100.0 * v / max(self.n, 1) for m, v in w.items()} for c, w in self.wins.items()}
+
+
+def evaluate_problems(P: Problems, tally: Tally, tag=None, parallax_out=None):
+    """Run every method on P, add to the tally; returns per-method world points."""
+    pts = {m: points(P, m) for m in METHODS}
+    crit = {m: criteria(*errors(P, pts[m])) for m in METHODS}
+    tally.add(crit, tag)
+    return pts
+
+
+# --- the synthetic protocol (Sec. 9) ---------------------------------------
+
+DISTANCES = [2.0 ** n for n in range(-1, 7)]
+SIGMAS = [0.5, 1.0, 2.0, 4.0, 8.0]
+
+
+def synthetic_clouds(points_per_cloud, seed=0):
+    """(config, d, sigma, Problems) for every cloud of the protocol."""
+    rng = np.random.default_rng(seed)
+    for config in synthetic.CONFIGS:
+        for d in DISTANCES:
+            for sigma in SIGMAS:
+                p = synthetic.paper_problem(config, points_per_cloud, d, sigma, rng)
+                yield config, d, sigma, Problems(p["u0"], p["u1"], synthetic.K, *p["poses"], X=p["X"])
+
+
+def speed(P: Problems, repeats=3):
+    """Points per second of every method on the same problems, one thread."""
+    import numba
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        out = {}
+        for m in METHODS:
+            points(P, m) if m in OURS + ("midpoint",) else None  # load compiled kernels
+            best = math.inf
+            for _ in range(repeats):
+                t = time.perf_counter()
+                points(P, m)
+                best = min(best, time.perf_counter() - t)
+            out[m] = len(P) / best
+        return out
+    finally:
+        numba.set_num_threads(threads)
+
+
+# --- real data --------------------------------------------------------------
+
+def merton_problems(root):
+    """Oxford Merton College I: the three view pairs of its point tracks,
+    cameras from the provided P matrices (K, R, C by RQ decomposition)."""
+    import cv2
+    root = Path(root)
+    Ps = [np.loadtxt(root / "2D" / f"{i + 1:03d}.P") for i in range(3)]
+    decomp = [cv2.decomposeProjectionMatrix(P)[:3] for P in Ps]
+    Ks = [K / K[2, 2] for K, _, _ in decomp]
+    poses = [(R, -R @ (C[:3, 0] / C[3, 0])) for (_, R, C) in decomp]
+    corners = [np.loadtxt(root / "2D" / f"{i + 1:03d}.corners") for i in range(3)]
+    tracks = np.genfromtxt(root / "2D" / "nview-corners", dtype=str)
+    out = []
+    for a, b in ((0, 1), (1, 2), (0, 2)):
+        keep = (tracks[:, a] != "*") & (tracks[:, b] != "*")
+        ia, ib = tracks[keep, a].astype(int), tracks[keep, b].astype(int)
+        out.append((f"merton_{a + 1}{b + 1}", Problems(corners[a][ia], corners[b][ib],
+                                                      np.stack([Ks[a], Ks[b]]), poses[a], poses[b])))
+    return out
+
+
+def fountain_problems(root, a=4, b=5, max_features=8192):
+    """Fountain-P11: SIFT matches of two images along their ground-truth
+    epipolar geometry (as `angtri pair` finds them)."""
+    import cv2
+    from .pair import detect, epipolar_match
+    root = Path(root)
+
+    def camera(i):
+        v = np.array((root / "gt_dense_cameras" / f"{i:04d}.jpg.camera").read_text().split(), float)
+        K, Rwc, C = v[:9].reshape(3, 3), v[12:21].reshape(3, 3), v[21:24]
+        U, _, Vt = np.linalg.svd(Rwc)
+        R = (U @ Vt).T
+        return K, (R, -R @ C)
+    (K, p0), (_, p1) = camera(a), camera(b)
+    K = K.copy()
+    K[:2, 2] += 0.5          # COLMAP pixel convention, as angtri reads keypoints
+    xy = []
+    for i in (a, b):
+        img = cv2.imread(str(root / "images" / f"{i:04d}.jpg"), cv2.IMREAD_COLOR)
+        xy.append(detect(img, "sift", max_features))
+    Ki = np.linalg.inv(K)
+    f = [np.column_stack([k[0], np.ones(len(k[0]))]) @ Ki.T for k in xy]
+    R, t = p1[0] @ p0[0].T, p1[1] - p1[0] @ p0[0].T @ p0[1]
+    tol = 2.0 / K[0, 0]
+    i0, i1, _ = epipolar_match(f[0], f[1], xy[0][1], xy[1][1], R, t, tol)
+    return [(f"fountain_{a:02d}{b:02d}", Problems(xy[0][0][i0], xy[1][0][i1], K, p0, p1))]
+
+
+# --- the command ------------------------------------------------------------
+
+def run_evaluate(output, quick=False, realdata=None, overwrite=False, progress=None, seed=0):
+    """Write evaluation.json, table2.md, table3.md and fig5.png into `output`."""
+    from . import export
+    per_cloud = 850 if quick else 2500
+    clouds = list(synthetic_clouds(per_cloud, seed))
+    tally = Tally()
+    rel3d = {m: [] for m in METHODS}
+    parallax = []
+    t0 = time.perf_counter()
+    for config, d, sigma, P in (progress(clouds) if progress else clouds):
+        pts = evaluate_problems(P, tally, tag=f"{config} d={d:g} sigma={sigma:g}")
+        centre = 0.5 * sum(-R.T @ t for R, t in P.poses)
+        scale = np.linalg.norm(P.X - centre, axis=1)
+        for m in METHODS:
+            rel3d[m].append(np.linalg.norm(pts[m] - P.X, axis=1) / scale)
+        r0, r1 = P.f0 @ P.poses[0][0], P.f1 @ P.poses[1][0]   # observed rays, world frame
+        parallax.append(np.arctan2(np.linalg.norm(np.cross(r0, r1), axis=1), (r0 * r1).sum(1)))
+    t_syn = time.perf_counter() - t0
+    rel3d = {m: np.concatenate(v) for m, v in rel3d.items()}
+    parallax = np.concatenate(parallax)
+
+    real = {}
+    if realdata is not None and Path(realdata).is_dir():
+        sets = []
+        merton = Path(realdata) / "oxford_merton_college_I"
+        if merton.is_dir():
+            sets += merton_problems(merton)
+        fountain = Path(realdata) / "strecha_fountain-P11"
+        if fountain.is_dir():
+            sets += fountain_problems(fountain)
+        for name, P in sets:
+            tr = Tally()
+            evaluate_problems(P, tr, tag=name)
+            real[name] = {"problems": tr.n, "optimality": tr.percent(),
+                          "not_lowest_in_own_criterion": {m: len(v) for m, v in tr.misses.items()}}
+
+    # speed on one cloud of every configuration, 200 k points
+    rng = np.random.default_rng(seed + 1)
+    n_speed = 100_000 if quick else 400_000
+    sp = [synthetic.paper_problem(c, n_speed // 3, 4.0, 1.0, rng) for c in synthetic.CONFIGS]
+    P = Problems(np.concatenate([p["u0"] for p in sp]), np.concatenate([p["u1"] for p in sp]), synthetic.K,
+                 *sp[0]["poses"])
+    speeds = speed(P)
+
+    keep = parallax >= np.percentile(parallax, 5)
+    result = {
+        "problems": tally.n,
+        "protocol": {"points_per_cloud": per_cloud, "distances": DISTANCES, "sigmas_px": SIGMAS,
+                     "configs": list(synthetic.CONFIGS), "image": [synthetic.SIZE, synthetic.SIZE],
+                     "focal_px": synthetic.F, "pose_jitter": 0.01, "seed": seed},
+        "methods": list(METHODS),
+        "tie_relative": TIE,
+        "optimality": tally.percent(),
+        "not_lowest_in_own_criterion": {m: v[:50] for m, v in tally.misses.items()},
+        "speed": speeds,
+        "relative_speed": {m: s / speeds["midpoint"] for m, s in speeds.items()},
+        "paper": {"speed": PAPER_SPEED,
+                  "relative_speed": {m: s / PAPER_SPEED["midpoint"] for m, s in PAPER_SPEED.items()},
+                  "table2": PAPER_TABLE2},
+        "accuracy": {m: {"median_rel_3d_error": float(np.nanmedian(v)),
+                         "median_rel_3d_error_after_discarding_5pct_lowest_parallax":
+                             float(np.nanmedian(v[keep]))} for m, v in rel3d.items()},
+        "real": real,
+        "timing_s": {"synthetic": t_syn},
+    }
+    with export.atomic_dir(output, overwrite) as tmp:
+        (tmp / "evaluation.json").write_text(json.dumps(result, indent=2) + "\n")
+        (tmp / "table2.md").write_text(table2_md(result))
+        (tmp / "table3.md").write_text(table3_md(result))
+        fig5(tmp / "fig5.png", rel3d, keep)
+    return result
+
+
+LABELS = {"theta_l1": "θ0 + θ1", "theta_l2": "θ0² + θ1²", "sin2_l2": "sin²θ0 + sin²θ1",
+          "theta_linf": "max(θ0, θ1)", "pixel_l1": "d0 + d1", "pixel_l2": "d0² + d1²",
+          "pixel_linf": "max(d0, d1)"}
+
+
+def table2_md(r):
+    head = "| criterion | " + " | ".join(METHODS) + " |\n|---|" + "---|" * len(METHODS) + "\n"
+
+    def rows(opt):
+        return "".join(f"| {LABELS[c]} | " + " | ".join(_pct(opt[c][m]) for m in METHODS) + " |\n"
+                       for c in CRITERIA)
+    out = (f"# Table 2: percentage of problems on which each method is lowest\n\n"
+           f"Synthetic protocol of Sec. 9, {r['problems']:,} problems; ties within "
+           f"{r['tie_relative']:g} relative count for every tied method, so rows can sum "
+           f"past 100%. θ: angular error of each ray to the returned point, d: pixel error.\n\n"
+           + head + rows(r["optimality"]))
+    for name, d in r["real"].items():
+        out += f"\n## {name} ({d['problems']:,} problems)\n\n" + head + rows(d["optimality"])
+    out += ("\nPaper (all datasets): θ0+θ1: L1 ang 100%; θ0²+θ1²: L2 ang 99.9999%; "
+            "sin²: L2 ang 100%; max θ: L∞ ang 100%; d0+d1: HS L1 70.84%, L1 ang 29.16%; "
+            "d0²+d1²: HS L2 23.14%, Lindstrom 76.86%.\n")
+    return out
+
+
+def _pct(v):
+    return "-" if v == 0 else (f"{v:.4f}%" if v < 99.99 or v == 100 else f"{v:.6f}%")
+
+
+def table3_md(r):
+    out = ("# Table 3: speed (points per second, one thread, same points)\n\n"
+           "| method | points/s | relative to midpoint | paper points/s | paper relative |\n"
+           "|---|---|---|---|---|\n")
+    for m in METHODS:
+        s, rel = r["speed"][m], r["relative_speed"][m]
+        ps = r["paper"]["speed"].get(m)
+        pr = r["paper"]["relative_speed"].get(m)
+        out += (f"| {m} | {_si(s)} | {rel:.3f} | {_si(ps) if ps else '-'} | "
+                f"{f'{pr:.3f}' if pr else '-'} |\n")
+    out += ("\nOurs and midpoint: angtri's numba kernels (discard rules off); dlt: "
+            "cv2.triangulatePoints; hs_l2: cv2.correctMatches + intersection; lindstrom: "
+            "numpy niter2 + intersection. Paper: C++ on an i7-4810MQ (lindstrom: 2 iterations).\n")
+    return out
+
+
+def _si(v):
+    return f"{v / 1e6:.2f} M" if v >= 1e6 else f"{v / 1e3:.0f} K"
+
+
+def fig5(path, rel3d, keep):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
+    bins = np.logspace(-6, 1, 80)
+    for ax, sel, title in ((axes[0], slice(None), "all points"),
+                           (axes[1], keep, "after discarding the 5% with the lowest parallax")):
+        for m in METHODS:
+            v = rel3d[m][sel]
+            ax.hist(np.clip(v[np.isfinite(v)], bins[0], bins[-1]), bins=bins, histtype="step", label=m)
+        ax.set_xscale("log")
+        ax.set_title(f"3D error relative to distance: {title}")
+        ax.set_ylabel("points")
+    axes[1].set_xlabel("|X - X_true| / |X_true - baseline centre|")
+    axes[0].legend(ncol=4, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
