@@ -278,6 +278,7 @@ def fountain_problems(root, a=4, b=5, max_features=8192):
 def run_evaluate(output, quick=False, realdata=None, overwrite=False, progress=None, seed=0):
     """Write evaluation.json, table2.md, table3.md and fig5.png into `output`."""
     from . import export
+    export.check_target(output, overwrite)
     per_cloud = 850 if quick else 2500
     clouds = list(synthetic_clouds(per_cloud, seed))
     tally = Tally()

@@ -31,16 +31,22 @@ def write_ply(path, xyz, rgb, **fields):
         raise OSError(f"could not write {path}")
 
 
+def check_target(target, overwrite=False):
+    """Refuse, before any work, an output that `atomic_dir` would refuse."""
+    target = Path(target)
+    if target.exists() and not target.is_dir():
+        raise FileExistsError(f"{target}: exists and is not a folder")
+    if target.is_dir() and any(target.iterdir()) and not overwrite:
+        raise FileExistsError(f"{target}: not empty (use --overwrite to replace it)")
+
+
 @contextmanager
 def atomic_dir(target, overwrite=False):
     """Yield a fresh temporary folder beside `target`; on success it replaces
     `target` in one rename, on any error it is removed and `target` is left
     as it was. A non-empty `target` is refused unless `overwrite`."""
     target = Path(target)
-    if target.exists() and not target.is_dir():
-        raise FileExistsError(f"{target}: exists and is not a folder")
-    if target.is_dir() and any(target.iterdir()) and not overwrite:
-        raise FileExistsError(f"{target}: not empty (use --overwrite to replace it)")
+    check_target(target, overwrite)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
     try:

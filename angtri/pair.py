@@ -274,6 +274,7 @@ def run_pair(image0, image1, output, pose=None, model=None, method="l1", feature
     timing = {}
     t_ = time.perf_counter()
     step("reading inputs")
+    export.check_target(output, overwrite)
     if (pose is None) == (model is None):
         raise ModelError("give exactly one of --pose POSE.json and --model MODEL_DIR")
     if features not in FEATURES:

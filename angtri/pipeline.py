@@ -24,6 +24,7 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     timing = {}
     t = time.perf_counter()
     step("reading model")
+    export.check_target(output, overwrite)
     rec = colmap.read_model(model_dir)
     if images is not None and not Path(images).is_dir():
         raise colmap.ModelError(f"{images}: no such image folder")

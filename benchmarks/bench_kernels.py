@@ -12,6 +12,7 @@ import numpy as np
 from angtri import synthetic
 
 PAPER = {"midpoint": 1.0, "l1": 0.71, "l2": 0.016, "linf": 0.33}  # Table 3, relative to midpoint
+TARGET = {"midpoint": 2.0, "l1": 2.0, "l2": 1.2, "linf": 1.6}   # x numpy midpoint, issue #2
 
 
 def best_of(f, n=5):
@@ -46,22 +47,32 @@ def kernels(n=2_000_000):
     R, t = angtri.relative_pose(*p["poses"][0], *p["poses"][1])
     f0, f1 = p["f0"], p["f1"]
     soa0, soa1 = tuple(np.ascontiguousarray(f0.T)), tuple(np.ascontiguousarray(f1.T))
-    base = n / best_of(lambda: numpy_midpoint(soa0, soa1, R, t))
     P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
     P1 = np.hstack([R, t[:, None]])
     x0, x1 = np.ascontiguousarray(f0[:, :2].T), np.ascontiguousarray(f1[:, :2].T)
-    cv = n / best_of(lambda: cv2.triangulatePoints(P0, P1, x0, x1), 2)
-    print(f"one thread, N = {n:,}, thresholds on (2 deg, 1.5 deg)")
-    print(f"  numpy midpoint (SoA)     {base / 1e6:7.2f} M points/s")
-    print(f"  cv2.triangulatePoints    {cv / 1e6:7.2f} M points/s")
-    print(f"  {'method':<10}{'M pts/s':>9}{'x numpy mid':>13}{'x cv2':>8}{'rel. midpoint':>15}{'paper':>7}")
-    speeds = {}
+    th = dict(max_error=math.radians(2), min_parallax=math.radians(1.5))
+    runs = {"numpy": lambda: numpy_midpoint(soa0, soa1, R, t)}
     for m in angtri.METHODS:
         angtri.triangulate(f0[:10], f1[:10], R, t, m)  # load the compiled kernel
-        speeds[m] = n / best_of(lambda: angtri.triangulate(
-            f0, f1, R, t, m, max_error=math.radians(2), min_parallax=math.radians(1.5)))
+        runs[m] = lambda m=m: angtri.triangulate(f0, f1, R, t, m, **th)
+    # Interleaved rounds, best of each: drift of this noisy machine hits
+    # every contender alike.
+    best = {k: math.inf for k in runs}
+    for _ in range(7):
+        for k, f in runs.items():
+            tt = time.perf_counter()
+            f()
+            best[k] = min(best[k], time.perf_counter() - tt)
+    base = n / best.pop("numpy")
+    cv = n / best_of(lambda: cv2.triangulatePoints(P0, P1, x0, x1), 2)
+    speeds = {m: n / v for m, v in best.items()}
+    print(f"one thread, N = {n:,}, thresholds on (2 deg, 1.5 deg), best of 7 interleaved rounds")
+    print(f"  numpy midpoint (SoA)     {base / 1e6:7.2f} M points/s")
+    print(f"  cv2.triangulatePoints    {cv / 1e6:7.2f} M points/s")
+    print(f"  {'method':<10}{'M pts/s':>9}{'x numpy mid':>13}{'target':>8}{'x cv2':>8}{'rel. midpoint':>15}{'paper':>7}")
     for m, s in speeds.items():
-        print(f"  {m:<10}{s / 1e6:9.2f}{s / base:13.2f}{s / cv:8.2f}{s / speeds['midpoint']:15.3f}{PAPER[m]:7.3f}")
+        print(f"  {m:<10}{s / 1e6:9.2f}{s / base:13.2f}{TARGET[m]:8.1f}{s / cv:8.2f}"
+              f"{s / speeds['midpoint']:15.3f}{PAPER[m]:7.3f}")
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     s_all = n / best_of(lambda: angtri.triangulate(f0, f1, R, t, "l1"), 3)
     print(f"  l1 on {numba.config.NUMBA_NUM_THREADS} threads: {s_all / 1e6:.2f} M/s "

@@ -231,3 +231,16 @@ def test_help_lists_the_options():
     for opt in ("--pose", "--model", "--method", "--features", "--max-error", "--min-parallax",
                 "--overwrite", "--output", "x1 = R x0 + t"):
         assert opt in p.stdout
+
+
+def test_non_empty_output_is_refused_and_kept(tmp_path):
+    d = FIXTURES / "pair_fisheye"
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    p = run(d / "image0.jpg", d / "image1.jpg", "--pose", d / "pose.json", "-o", out)
+    assert p.returncode != 0 and "--overwrite" in p.stderr
+    assert [f.name for f in out.iterdir()] == ["keep.txt"]
+    p = run(d / "image0.jpg", d / "image1.jpg", "--pose", d / "pose.json", "-o", out, "--overwrite", "-q")
+    assert p.returncode == 0, p.stderr
+    assert sorted(f.name for f in out.iterdir()) == ["points.ply", "report.html", "report.json"]
