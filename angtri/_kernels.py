@@ -8,7 +8,12 @@ point, discard rules included.
 
 Speed notes (the loop is bound by divisions and square roots, not memory):
 - Rays are never normalised: every test below is written so that it is
-  invariant to the rays' lengths.
+  invariant to the rays' lengths, so corrected rays are left scaled by any
+  positive factor that saves a division.
+- One point per iteration. Four points side by side (a quarter of the
+  array apart) overlap their long dependency chains and measured L2 1.8x,
+  L-infinity 1.1x faster, but numba then compiles each kernel in 25-30 s
+  instead of 3 s, so we left it out.
 - Angles are not evaluated here. Each angle is written as the pair
   (|a x b|^2, a . b) into (yy_e, x_e) (N,2) for the errors and (yy_p, x_p)
   (N,) for the parallax; the caller takes one vectorised sqrt and arctan2.
@@ -73,12 +78,13 @@ def _above(yy, x, c, s):
 
 @njit(**_INLINE)
 def _project2(m00, m01, m02, m10, m11, m12, n0, n1, n2):
-    """Both rays minus their components along n (n need not be unit)."""
-    w = 1.0 / _dot(n0, n1, n2, n0, n1, n2)
-    s = _dot(m00, m01, m02, n0, n1, n2) * w
-    q = _dot(m10, m11, m12, n0, n1, n2) * w
-    return (m00 - s * n0, m01 - s * n1, m02 - s * n2,
-            m10 - q * n0, m11 - q * n1, m12 - q * n2)
+    """Both rays minus their components along n (n need not be unit), each
+    scaled by |n|^2 > 0: no division (see the speed notes)."""
+    w = _dot(n0, n1, n2, n0, n1, n2)
+    s = _dot(m00, m01, m02, n0, n1, n2)
+    q = _dot(m10, m11, m12, n0, n1, n2)
+    return (w * m00 - s * n0, w * m01 - s * n1, w * m02 - s * n2,
+            w * m10 - q * n0, w * m11 - q * n1, w * m12 - q * n2)
 
 
 @njit(**_INLINE)
@@ -154,11 +160,11 @@ def _correct_l1(m):
     b0, b1, b2 = _cross(m10, m11, m12, t0, t1, t2)
     aa = _dot(a0, a1, a2, a0, a1, a2) * _dot(m10, m11, m12, m10, m11, m12)
     bb = _dot(b0, b1, b2, b0, b1, b2) * _dot(m00, m01, m02, m00, m01, m02)
-    if aa <= bb:  # project m0 onto the plane of m1 and t (normal b)
-        s = _dot(m00, m01, m02, b0, b1, b2) / _dot(b0, b1, b2, b0, b1, b2)
-        return m00 - s * b0, m01 - s * b1, m02 - s * b2, m10, m11, m12
-    s = _dot(m10, m11, m12, a0, a1, a2) / _dot(a0, a1, a2, a0, a1, a2)
-    return m00, m01, m02, m10 - s * a0, m11 - s * a1, m12 - s * a2
+    if aa <= bb:  # project m0 onto the plane of m1 and t (normal b), times |b|^2
+        s, w = _dot(m00, m01, m02, b0, b1, b2), _dot(b0, b1, b2, b0, b1, b2)
+        return w * m00 - s * b0, w * m01 - s * b1, w * m02 - s * b2, m10, m11, m12
+    s, w = _dot(m10, m11, m12, a0, a1, a2), _dot(a0, a1, a2, a0, a1, a2)
+    return m00, m01, m02, w * m10 - s * a0, w * m11 - s * a1, w * m12 - s * a2
 
 
 @njit(**_INLINE)
@@ -214,12 +220,11 @@ def _correct_l2(m):
     C = q0 * q0 * w0 + q1 * q1 * w1
     h = math.sqrt(0.25 * (A - C) * (A - C) + B * B)
     # Eigenvector of the smallest eigenvalue, in the form free of cancellation.
-    if A >= C:
-        u, v = B, -0.5 * (A - C) - h
-    else:
-        u, v = -0.5 * (C - A) - h, B
-    if u == 0.0 and v == 0.0:  # M isotropic: every plane is optimal
-        u = 1.0
+    g = -0.5 * abs(A - C) - h
+    ge = A >= C
+    u = B if ge else g
+    v = g if ge else B
+    u = 1.0 if (u == 0.0) & (v == 0.0) else u  # M isotropic: every plane is optimal
     return _project2(m00, m01, m02, m10, m11, m12,
                      u * a0 + v * b0, u * a1 + v * b1, u * a2 + v * b2)
 
