@@ -148,3 +148,14 @@ def test_real_data_problems(realdata):
         # the provided cameras explain the corners: sub-pixel reprojection
         _, px = ev.errors(P, ev.points(P, "l2"))
         assert np.median(px) < 0.5
+
+
+def test_fountain_matches_as_problems(realdata):
+    [(name, P)] = ev.fountain_problems(realdata / "strecha_fountain-P11")
+    assert name == "fountain_0405" and len(P) >= 2000
+    tally = ev.Tally()
+    ev.evaluate_problems(P, tally, name)
+    for m, c in ev.OWN_CRITERION.items():
+        assert tally.percent()[c][m] >= 99.99, (m, tally.misses[m][:3])
+    _, px = ev.errors(P, ev.points(P, "l1"))
+    assert np.median(px.max(1)) < 1.0   # matches agree with the ground-truth cameras
