@@ -152,10 +152,10 @@ def detect(img, kind="sift", max_features=8192):
         det = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.02)
     elif kind == "orb":
         det = cv2.ORB_create(nfeatures=max_features)
-    elif kind == "akaze":
-        det = cv2.AKAZE_create()
-    elif kind == "brisk":
-        det = cv2.BRISK_create()
+    elif kind in ("akaze", "brisk"):  # in xfeatures2d since OpenCV 5
+        name = {"akaze": "AKAZE_create", "brisk": "BRISK_create"}[kind]
+        det = getattr(cv2, name, None) or getattr(cv2.xfeatures2d, name)
+        det = det()
     else:
         raise ValueError(f"unknown features {kind!r}; choose from {', '.join(FEATURES)}")
     kps, desc = det.detectAndCompute(gray, None)

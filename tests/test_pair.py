@@ -244,3 +244,22 @@ def test_non_empty_output_is_refused_and_kept(tmp_path):
     p = run(d / "image0.jpg", d / "image1.jpg", "--pose", d / "pose.json", "-o", out, "--overwrite", "-q")
     assert p.returncode == 0, p.stderr
     assert sorted(f.name for f in out.iterdir()) == ["points.ply", "report.html", "report.json"]
+
+
+@pytest.mark.parametrize("features", ["orb", "akaze", "brisk"])
+def test_other_detectors(tmp_path, features):
+    d = FIXTURES / "pair_fisheye"
+    out = tmp_path / "out"
+    p = run(d / "image0.jpg", d / "image1.jpg", "--pose", d / "pose.json", "-o", out, "-q",
+            "--features", features)
+    assert p.returncode == 0, p.stderr
+    scene = json.loads((d / "scene.json").read_text())
+    R0, t0 = (np.array(scene["cam0_from_world"][k]) for k in ("R", "t"))
+    X0 = points(out)["positions"]
+    c0 = -R0.T @ t0
+    v = (X0 - t0) @ R0 - c0
+    dist = np.linalg.norm(v, axis=1)
+    truth, _ = synthetic.room_hit(np.broadcast_to(c0, v.shape), v / dist[:, None],
+                                  np.array(scene["room_half_size"]))
+    assert len(X0) >= 300
+    assert np.median(np.abs(dist - truth) / truth) < 0.03
