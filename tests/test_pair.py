@@ -128,13 +128,10 @@ def test_lund_model_pair_lands_on_the_model(realdata, tmp_path):
     assert np.median(dist) < 0.005 * extent
 
 
-@pytest.mark.parametrize("kind", ["fisheye", "equirect"])
-def test_rendered_wide_angle_pair(tmp_path, kind):
-    d = FIXTURES / f"pair_{kind}"
-    out = tmp_path / "out"
-    p = run(d / "image0.jpg", d / "image1.jpg", "--pose", d / "pose.json", "-o", out, "-q")
-    assert p.returncode == 0, p.stderr
-    scene = json.loads((d / "scene.json").read_text())
+def room_depth_error(fixture, out):
+    """Points of a rendered pair (camera 0 frame) and their relative depth
+    error against the room's walls along the same ray from camera 0."""
+    scene = json.loads((fixture / "scene.json").read_text())
     R0, t0 = (np.array(scene["cam0_from_world"][k]) for k in ("R", "t"))
     X0 = points(out)["positions"]
     c0 = -R0.T @ t0
@@ -142,7 +139,16 @@ def test_rendered_wide_angle_pair(tmp_path, kind):
     dist = np.linalg.norm(v, axis=1)
     truth, _ = synthetic.room_hit(np.broadcast_to(c0, v.shape), v / dist[:, None],
                                   np.array(scene["room_half_size"]))
-    rel = np.abs(dist - truth) / truth
+    return X0, np.abs(dist - truth) / truth
+
+
+@pytest.mark.parametrize("kind", ["fisheye", "equirect"])
+def test_rendered_wide_angle_pair(tmp_path, kind):
+    d = FIXTURES / f"pair_{kind}"
+    out = tmp_path / "out"
+    p = run(d / "image0.jpg", d / "image1.jpg", "--pose", d / "pose.json", "-o", out, "-q")
+    assert p.returncode == 0, p.stderr
+    X0, rel = room_depth_error(d, out)
     off_axis = np.degrees(np.arctan2(np.linalg.norm(X0[:, :2], axis=1), X0[:, 2]))
     assert len(X0) >= 1000
     assert np.median(rel) < 0.01 and np.mean(rel > 0.1) < 0.01
@@ -253,13 +259,6 @@ def test_other_detectors(tmp_path, features):
     p = run(d / "image0.jpg", d / "image1.jpg", "--pose", d / "pose.json", "-o", out, "-q",
             "--features", features)
     assert p.returncode == 0, p.stderr
-    scene = json.loads((d / "scene.json").read_text())
-    R0, t0 = (np.array(scene["cam0_from_world"][k]) for k in ("R", "t"))
-    X0 = points(out)["positions"]
-    c0 = -R0.T @ t0
-    v = (X0 - t0) @ R0 - c0
-    dist = np.linalg.norm(v, axis=1)
-    truth, _ = synthetic.room_hit(np.broadcast_to(c0, v.shape), v / dist[:, None],
-                                  np.array(scene["room_half_size"]))
+    X0, rel = room_depth_error(d, out)
     assert len(X0) >= 300
-    assert np.median(np.abs(dist - truth) / truth) < 0.03
+    assert np.median(rel) < 0.03
