@@ -249,7 +249,7 @@ def fountain_problems(root, a=4, b=5, max_features=8192):
     """Fountain-P11: SIFT matches of two images along their ground-truth
     epipolar geometry (as `angtri pair` finds them)."""
     import cv2
-    from .pair import detect, epipolar_match
+    from .matching import detect, epipolar_match
     root = Path(root)
 
     def camera(i):

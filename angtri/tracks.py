@@ -300,7 +300,7 @@ def retriangulate_tracks(obs: Observations, method="l1", max_error=math.radians(
     import time
     timing = {}
     t0 = time.perf_counter()
-    T, M = len(obs.ptr) - 1, len(obs.dirs)
+    T = len(obs.ptr) - 1
     a, b, track, offsets = _hypotheses(obs, int(max_pairs))
     # Each hypothesis in world-aligned frames at its two centres: x1 = x0 +
     # (c_a - c_b), so no per-pair rotation (angles do not depend on the frame).

@@ -182,13 +182,11 @@ def cmd_evaluate(a):
     real = a.realdata or os.environ.get("ANGTRI_REALDATA") or "../shared/realdata"
     if a.realdata and not Path(a.realdata).is_dir():
         raise ValueError(f"{a.realdata}: no such folder")
-    progress = None
-    if not a.quiet:
+    def bar(items):
         from tqdm import tqdm
-
-        def progress(items):
-            return tqdm(items, desc="synthetic clouds", unit="cloud", file=sys.stderr, leave=False, disable=None)
-    r = run_evaluate(a.output, a.quick, real if Path(real).is_dir() else None, a.overwrite, progress, a.seed)
+        return tqdm(items, desc="synthetic clouds", unit="cloud", file=sys.stderr, leave=False, disable=None)
+    r = run_evaluate(a.output, a.quick, real if Path(real).is_dir() else None, a.overwrite,
+                     None if a.quiet else bar, a.seed)
     if not a.quiet:
         print(f"{r['problems']:,} synthetic problems; real: {', '.join(r['real']) or 'none found'}")
         for m in OURS:

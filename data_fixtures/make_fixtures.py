@@ -13,7 +13,6 @@ from pathlib import Path
 
 import angtri  # noqa: F401  (loads zlib before pycolmap)
 import cv2
-import numpy as np
 
 from angtri import synthetic
 

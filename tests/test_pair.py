@@ -11,7 +11,7 @@ import pytest
 
 import angtri
 from angtri import synthetic
-from angtri.pair import epipolar_match
+from angtri.matching import epipolar_match
 from conftest import FIXTURES
 
 
