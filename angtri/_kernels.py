@@ -10,10 +10,10 @@ Speed notes (the loop is bound by divisions and square roots, not memory):
 - Rays are never normalised: every test below is written so that it is
   invariant to the rays' lengths, so corrected rays are left scaled by any
   positive factor that saves a division.
-- One point per iteration. Four points side by side (a quarter of the
-  array apart) overlap their long dependency chains and measured L2 1.8x,
-  L-infinity 1.1x faster, but numba then compiles each kernel in 25-30 s
-  instead of 3 s, so we left it out.
+- L2 takes four points per iteration (see kernel_l2). Doing the same for
+  every method with everything inlined measured L2 1.8x, L-infinity 1.1x,
+  L1 and midpoint 1.05-1.15x faster, but numba then compiles each kernel in
+  25-30 s instead of 3 s.
 - Angles are not evaluated here. Each angle is written as the pair
   (|a x b|^2, a . b) into (yy_e, x_e) (N,2) for the errors and (yy_p, x_p)
   (N,) for the parallax; the caller takes one vectorised sqrt and arctan2.
@@ -275,11 +275,40 @@ def kernel_l1(f0, f1, R, t, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
         _finish(i, m, _correct_l1(m), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
 
 
+@njit(cache=True, error_model="numpy", fastmath={"contract", "arcp", "nsz"})
+def _finish_call(i, m, c, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
+    """`_finish` as a function of its own (compiled once, called)."""
+    _finish(i, m, c, th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+
+
 @njit(**_OPTS)
 def kernel_l2(f0, f1, R, t, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
-    for i in prange(f0.shape[0]):
+    # Four points a quarter of the array apart per iteration: the L2
+    # correction is one long chain of dependent operations, and four
+    # independent chains side by side overlap in the CPU (1.4-1.6x measured;
+    # two points per iteration gained nothing). _finish stays a call so that
+    # numba compiles it once, not four times: 8 s to compile, not 30.
+    n = f0.shape[0]
+    q = n // 4
+    for i in prange(q):
+        j = i + q
+        k = i + 2 * q
+        l = i + 3 * q
         m = _load(f0, f1, R, t, i)
-        _finish(i, m, _correct_l2(m), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+        mj = _load(f0, f1, R, t, j)
+        mk = _load(f0, f1, R, t, k)
+        ml = _load(f0, f1, R, t, l)
+        c = _correct_l2(m)
+        cj = _correct_l2(mj)
+        ck = _correct_l2(mk)
+        cl = _correct_l2(ml)
+        _finish_call(i, m, c, th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+        _finish_call(j, mj, cj, th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+        _finish_call(k, mk, ck, th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+        _finish_call(l, ml, cl, th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+    for i in range(4 * q, n):
+        m = _load(f0, f1, R, t, i)
+        _finish_call(i, m, _correct_l2(m), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
 
 
 @njit(**_OPTS)

@@ -207,7 +207,7 @@ def test_bad_arguments_raise():
 
 def test_per_point_poses_equal_one_call_per_pose():
     rng = np.random.default_rng(5)
-    n = 3000  # spans several internal chunks
+    n = 16384 + 1003  # two internal chunks; the second ends off the kernels' 4-point stride
     Rs = np.array([synthetic.random_rotation(rng) for _ in range(n)])
     ts = rng.normal(size=(n, 3))
     X0 = rng.normal(size=(n, 3)) + (0, 0, 4)
@@ -216,7 +216,7 @@ def test_per_point_poses_equal_one_call_per_pose():
     f1 = synthetic.perturb(X1 / np.linalg.norm(X1, axis=1, keepdims=True), 1e-3, rng)
     for method in angtri.METHODS:
         batch = angtri.triangulate(f0, f1, Rs, ts, method)
-        for i in rng.choice(n, 20, replace=False):
+        for i in np.r_[rng.choice(n, 20, replace=False), 0, 16383, 16384, n - 4, n - 3, n - 2, n - 1]:
             one = angtri.triangulate(f0[i:i + 1], f1[i:i + 1], Rs[i], ts[i], method)
             np.testing.assert_allclose(batch.points[i], one.points[0], rtol=1e-12)
             assert batch.status[i] == one.status[0]
