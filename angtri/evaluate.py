@@ -204,21 +204,21 @@ def synthetic_clouds(points_per_cloud, seed=0):
 
 
 def speed(P: Problems, repeats=3):
-    """Points per second of every method on the same problems, one thread."""
+    """Points per second of every method on the same problems, one thread,
+    best of `repeats` interleaved rounds (drift hits every method alike)."""
     import numba
     threads = numba.get_num_threads()
     numba.set_num_threads(1)
     try:
-        out = {}
-        for m in METHODS:
-            points(P, m) if m in OURS + ("midpoint",) else None  # load compiled kernels
-            best = math.inf
-            for _ in range(repeats):
+        best = {m: math.inf for m in METHODS}
+        for m in OURS + ("midpoint",):
+            points(Problems(P.u0[:8], P.u1[:8], np.stack(P.Ks), *P.poses), m)  # load the kernels
+        for _ in range(repeats):
+            for m in METHODS:
                 t = time.perf_counter()
                 points(P, m)
-                best = min(best, time.perf_counter() - t)
-            out[m] = len(P) / best
-        return out
+                best[m] = min(best[m], time.perf_counter() - t)
+        return {m: len(P) / v for m, v in best.items()}
     finally:
         numba.set_num_threads(threads)
 
@@ -387,9 +387,12 @@ def table3_md(r):
         pr = r["paper"]["relative_speed"].get(m)
         out += (f"| {m} | {_si(s)} | {rel:.3f} | {_si(ps) if ps else '-'} | "
                 f"{f'{pr:.3f}' if pr else '-'} |\n")
-    out += ("\nOurs and midpoint: angtri's numba kernels (discard rules off); dlt: "
-            "cv2.triangulatePoints; hs_l2: cv2.correctMatches + intersection; lindstrom: "
-            "numpy niter2 + intersection. Paper: C++ on an i7-4810MQ (lindstrom: 2 iterations).\n")
+    out += ("\nEvery method from pixels and world poses to world points, best of 3 interleaved "
+            "rounds. Ours and midpoint: angtri.triangulate_world (numba kernels, discard rules off; "
+            "the world-frame conversion costs about as much as the midpoint kernel itself, which is "
+            "why midpoint leads by less than in the paper); dlt: cv2.triangulatePoints; hs_l2: "
+            "cv2.correctMatches + intersection; lindstrom: numpy niter2 + intersection. `make bench` "
+            "times the bare kernels. Paper: C++ on an i7-4810MQ (lindstrom: 2 iterations).\n")
     return out
 
 
