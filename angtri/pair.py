@@ -14,10 +14,8 @@ from . import colmap, export, report
 from .cameras import cam_rays, project
 from .matching import FEATURES, detect, epipolar_match, pixel_angle
 from .colmap import ModelError
-from .triangulate import Status, triangulate
+from .triangulate import triangulate
 
-REASONS = {int(Status.BEHIND): "behind_camera", int(Status.LARGE_ERROR): "large_error",
-           int(Status.LOW_PARALLAX): "low_parallax", int(Status.DEGENERATE): "degenerate"}
 _MODELS = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
 
 
@@ -196,7 +194,6 @@ def run_pair(image0, image1, output, pose=None, model=None, method="l1", feature
     t_ = time.perf_counter()
     step("writing outputs")
     err_deg = np.degrees(res.errors)
-    discarded = {name: int(np.sum(res.status == code)) for code, name in REASONS.items()}
     rep = {
         "method": method,
         "options": {"image0": str(image0), "image1": str(image1),
@@ -209,7 +206,7 @@ def run_pair(image0, image1, output, pose=None, model=None, method="l1", feature
         "counts": {"keypoints": {"image0": int(len(xy0)), "image1": int(len(xy1))},
                    "epipolar_candidates_per_keypoint": report.stats(n_cand),
                    "candidate_matches": int(len(i0)), "kept": int(keep.sum()),
-                   "discarded": {k: v for k, v in discarded.items() if v}},
+                   "discarded": report.discarded(res.status)},
         "angular_error_deg": report.stats(err_deg[keep].ravel()),
         "reprojection_error_px": report.stats(np.concatenate([rep0[keep], rep1[keep]])),
         "parallax_deg": report.stats(np.degrees(res.parallax[keep])),

@@ -7,12 +7,8 @@ import numpy as np
 
 from . import colmap, export, report
 from .cameras import reprojection_errors
-from .triangulate import Status
 from .tracks import retriangulate, track_errors
 
-REASONS = {int(Status.BEHIND): "behind_camera", int(Status.LARGE_ERROR): "large_error",
-           int(Status.LOW_PARALLAX): "low_parallax", int(Status.DEGENERATE): "degenerate",
-           -1: "too_short"}
 
 
 def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_parallax_deg=1.5,
@@ -63,14 +59,13 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     if images is not None:
         out_rec.extract_colors_for_all_images(str(images))
         colors[kept] = np.array([out_rec.points3D[int(p)].color for p in obs.point_ids[kept]])
-    reasons = {name: int(np.sum(tr.reasons == code)) for code, name in REASONS.items()}
     rep = {
         "method": method,
         "options": {"max_error_deg": max_error_deg, "min_parallax_deg": min_parallax_deg,
                     "max_pairs": max_pairs, "refine": refine, "model": str(model_dir),
                     "images": None if images is None else str(images)},
         "counts": {"tracks": int(len(tr.kept)), "kept": int(len(kept)),
-                   "discarded": {k: v for k, v in reasons.items() if v},
+                   "discarded": report.discarded(tr.reasons),
                    "observations": int(len(obs.xy)), "inlier_observations": int(tr.inlier.sum())},
         "input": {"angular_error_deg": report.stats(np.degrees(ang_in)),
                   "reprojection_error_px": report.stats(rep_in)},

@@ -6,6 +6,19 @@ import json
 
 import numpy as np
 
+from .triangulate import Status
+
+# report.json names of discard reasons (Status values; -1: a track too short)
+REASONS = {int(Status.BEHIND): "behind_camera", int(Status.LARGE_ERROR): "large_error",
+           int(Status.LOW_PARALLAX): "low_parallax", int(Status.DEGENERATE): "degenerate",
+           -1: "too_short"}
+
+
+def discarded(codes):
+    """{reason: count} of the discard reasons present in `codes`."""
+    counts = {name: int(np.sum(codes == code)) for code, name in REASONS.items()}
+    return {k: v for k, v in counts.items() if v}
+
 
 def stats(values):
     """{mean, median, p90, max, n} of the finite values (None when empty)."""

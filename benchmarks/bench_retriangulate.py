@@ -16,15 +16,7 @@ import numpy as np
 import pycolmap
 
 from angtri import synthetic
-
-
-def best_of(f, n):
-    best = math.inf
-    for _ in range(n):
-        t = time.perf_counter()
-        f()
-        best = min(best, time.perf_counter() - t)
-    return best
+from bench_kernels import best_of  # same folder
 
 
 def colmap_inputs(rec):

@@ -33,6 +33,23 @@ def _ratio(s):
     return v
 
 
+def _output_options(p):
+    """-o/--output, --overwrite and -q, as every command takes them."""
+    p.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder (created whole, or not at all)")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+
+
+def _method_options(p, error_of, angle_of):
+    """--method, --max-error, --min-parallax with COLMAP's defaults."""
+    p.add_argument("--method", choices=("l1", "l2", "linf", "midpoint"), default="l1",
+                   help="two-view method (default: l1)")
+    p.add_argument("--max-error", type=_positive_deg, default=2.0, metavar="DEG",
+                   help=f"max angular error of {error_of}, degrees (default: 2, as COLMAP)")
+    p.add_argument("--min-parallax", type=_positive_deg, default=1.5, metavar="DEG",
+                   help=f"min triangulation angle{angle_of}, degrees (default: 1.5, as COLMAP)")
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="angtri", description=(
         "Closed-form optimal two-view triangulation on angular errors "
@@ -45,19 +62,12 @@ def build_parser():
                        "pairwise with the chosen method and the discard rules; write points.ply, an "
                        "updated model in sparse/, report.json and report.html into --output.")
     r.add_argument("model", metavar="MODEL_DIR", help="COLMAP model folder (cameras, images, points3D)")
-    r.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder (created whole, or not at all)")
-    r.add_argument("--method", choices=("l1", "l2", "linf", "midpoint"), default="l1",
-                   help="two-view method (default: l1)")
-    r.add_argument("--max-error", type=_positive_deg, default=2.0, metavar="DEG",
-                   help="max angular error of an observation, degrees (default: 2, as COLMAP)")
-    r.add_argument("--min-parallax", type=_positive_deg, default=1.5, metavar="DEG",
-                   help="min triangulation angle of a pair, degrees (default: 1.5, as COLMAP)")
+    _output_options(r)
+    _method_options(r, "an observation", " of a pair")
     r.add_argument("--max-pairs", type=_positive_int, default=10, metavar="N",
                    help="two-view hypotheses per track, widest parallax first (default: 10)")
     r.add_argument("--no-refine", action="store_true", help="keep the pure pairwise point (no multi-view refinement)")
     r.add_argument("--images", metavar="DIR", help="image folder: colour points from the images")
-    r.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
-    r.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
 
     q = sub.add_parser("pair", help="match and triangulate two images with known cameras and pose",
                        description="Detect features in two images with known cameras and relative pose, "
@@ -72,38 +82,29 @@ def build_parser():
     src.add_argument("--pose", metavar="POSE.json", help="cameras and relative pose (see above)")
     src.add_argument("--model", metavar="MODEL_DIR", help="COLMAP model holding both images (by file "
                      "name): cameras and poses from it, points in its world frame")
-    q.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder (created whole, or not at all)")
-    q.add_argument("--method", choices=("l1", "l2", "linf", "midpoint"), default="l1",
-                   help="two-view method (default: l1)")
+    _output_options(q)
+    _method_options(q, "a ray", "")
     q.add_argument("--features", choices=("sift", "orb", "akaze", "brisk"), default="sift",
                    help="OpenCV detector and descriptor (default: sift)")
     q.add_argument("--max-features", type=_positive_int, default=8192, metavar="N",
                    help="keypoints per image, strongest first (default: 8192, as COLMAP)")
-    q.add_argument("--max-error", type=_positive_deg, default=2.0, metavar="DEG",
-                   help="max angular error of a ray, degrees (default: 2)")
-    q.add_argument("--min-parallax", type=_positive_deg, default=1.5, metavar="DEG",
-                   help="min triangulation angle, degrees (default: 1.5)")
     q.add_argument("--epipolar-px", type=_positive_float, default=2.0, metavar="PX",
                    help="matching tolerance: how far (in pixels at the image centre) a ray may "
                    "be moved to meet the other's epipolar plane (default: 2)")
     q.add_argument("--ratio", type=_ratio, default=0.7, metavar="R",
                    help="Lowe's ratio test against the second-best epipolar candidate (default: 0.7, stricter than Lowe's image-wide 0.8 because fewer keypoints compete)")
-    q.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
-    q.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
 
     e = sub.add_parser("evaluate", help="reproduce the paper's evaluation (Tables 2 and 3, Fig. 5)",
                        description="Run the synthetic protocol of Lee & Civera Sec. 9 (3 camera "
                        "configurations x 8 distances x 5 noise levels, 2,500 points per cloud) and the real "
                        "scenes when present, for ours (l1, l2, linf) and the baselines (midpoint, dlt, "
                        "hs_l2, lindstrom); write evaluation.json, table2.md, table3.md and fig5.png.")
-    e.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder (created whole, or not at all)")
+    _output_options(e)
     e.add_argument("--quick", action="store_true", help="850 points per cloud (102,000 problems) and a "
                    "smaller speed run: a few minutes")
     e.add_argument("--realdata", metavar="DIR", default=None,
                    help="real scenes (default: $ANGTRI_REALDATA, else ../shared/realdata; skipped when absent)")
     e.add_argument("--seed", type=int, default=0, help="random seed of the synthetic problems (default: 0)")
-    e.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
-    e.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
     return p
 
 
