@@ -22,6 +22,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m angtri.warmup
 	@touch $@
 
 test: install
@@ -41,6 +42,7 @@ reconstruct: install
 bench: install
 	$(BIN)/python benchmarks/bench_kernels.py
 	$(BIN)/python benchmarks/bench_retriangulate.py
+	$(BIN)/python benchmarks/bench_pair.py
 
 fixtures: install
 	$(BIN)/python data_fixtures/make_fixtures.py

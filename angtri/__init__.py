@@ -1,17 +1,45 @@
-"""angtri: closed-form optimal two-view triangulation on angular errors."""
-# pycolmap's wheel carries its own libz under the system soname: if it loads
-# first, Python's zlib module binds to it and crashes (free(): invalid
-# pointer) on the first compressobj().flush(). Load the real one first.
-import zlib  # noqa: F401  isort: skip
+"""angtri: closed-form optimal two-view triangulation on angular errors.
+
+The public names load on first use (PEP 562), so `import angtri` and the
+command line's start-up stay cheap and interruptible; `from angtri import
+triangulate` works as usual.
+"""
 import os
+import sys
+
+# pycolmap 4.2.1's wheel and Python's zlib module clash: if pycolmap loads
+# before zlib, the first zlib compression aborts the process (free(): invalid
+# pointer). Loading zlib first avoids it; when a caller imported pycolmap
+# first it is too late, and angtri itself then never compresses (its reports
+# are SVG and JPEG), but the caller's own zlib use would still crash.
+if "pycolmap" not in sys.modules:
+    import zlib  # noqa: F401  isort: skip
+    ZLIB_SAFE = True
+else:
+    ZLIB_SAFE = "zlib" in sys.modules and (
+        list(sys.modules).index("zlib") < list(sys.modules).index("pycolmap"))
 
 # Prefer OpenMP over a too-old TBB (numba warns at every first parallel call).
 os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp workqueue tbb")
-from .triangulate import (METHODS, Status, Triangulation, relative_pose,
-                          triangulate, triangulate_world)
 
-from .tracks import Retriangulation, retriangulate  # noqa: E402
+__version__ = "0.2.0"
 
-__version__ = "0.1.0"
-__all__ = ["METHODS", "Status", "Triangulation", "relative_pose", "triangulate",
-           "triangulate_world", "retriangulate", "Retriangulation", "__version__"]
+_LAZY = {"METHODS": "twoview", "Status": "twoview", "Triangulation": "twoview",
+         "relative_pose": "twoview", "triangulate": "twoview",
+         "triangulate_world": "twoview", "retriangulate": "tracks",
+         "Retriangulation": "tracks", "cam_rays": "cameras", "project": "cameras",
+         "to_reconstruction": "colmap"}
+__all__ = sorted(_LAZY) + ["__version__"]
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'angtri' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

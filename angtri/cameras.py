@@ -139,15 +139,13 @@ def pose_arrays(rigid):
     return np.asarray(rigid.rotation.matrix()), np.asarray(rigid.translation)
 
 
-def observations(rec: pycolmap.Reconstruction) -> Observations:
+def observations(rec: pycolmap.Reconstruction, arrays=None) -> Observations:
     """Every observation of every 3D point of `rec`, grouped by track
-    (tracks in ascending point3D id, elements in track order)."""
-    a = colmap.model_arrays(rec)
+    (tracks in ascending point3D id, elements in track order). `arrays`:
+    `colmap.track_arrays` of the model's files when the caller has them."""
+    a = colmap.model_arrays(rec) if arrays is None else arrays
     image_ids = a["image_ids"]
-    iids = np.unique(image_ids)
-    pos = np.zeros(int(iids.max(initial=0)) + 1, np.int64)
-    pos[iids] = np.arange(len(iids))
-    pos = pos[image_ids]
+    iids, pos = np.unique(image_ids, return_inverse=True)
     poses = [pose_arrays(rec.images[int(i)].cam_from_world()) for i in iids]
     Ri = np.array([p[0] for p in poses]).reshape(-1, 3, 3)
     ti = np.array([p[1] for p in poses]).reshape(-1, 3)

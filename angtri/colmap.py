@@ -1,7 +1,5 @@
-"""Read, validate and write COLMAP models (through pycolmap)."""
+"""Read, validate and write COLMAP models (binary and text)."""
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -32,46 +30,359 @@ def model_format(path) -> str:
         if any(have):
             missing = [f"{f}.{ext}" for f, h in zip(FILES, have) if not h]
             raise ModelError(f"{path}: incomplete COLMAP model, missing {', '.join(missing)}")
+    subs = sorted(d.name for d in path.iterdir() if d.is_dir() and any(
+        (d / f"cameras.{e}").is_file() for e in ("bin", "txt")))
+    if subs:
+        raise ModelError(f"{path}: not a COLMAP model itself; did you mean {path / subs[0]}?")
     raise ModelError(f"{path}: not a COLMAP model (no cameras/images/points3D .bin or .txt)")
 
 
-_PROBE = ("import zlib, sys, pycolmap\n"
-          "r = pycolmap.Reconstruction()\n"
-          "r.read(sys.argv[1])\n"
-          "print(r.num_points3D())\n")
+# --- reading and validating the files ------------------------------------------
+# pycolmap reads a damaged binary model without complaint (zeros, garbage),
+# loops on some truncations and aborts the process on others. So every file is
+# parsed here first, in one pass, from COLMAP's documented layouts: each count
+# and record checked against the file's length, every id and index against the
+# other files, every value that must be finite or positive checked. Only a
+# model that passes is handed to pycolmap (for its camera models).
+
+def _camera_models():
+    out = {}
+    for name, mid in pycolmap.CameraModelId.__members__.items():
+        if name == "INVALID":
+            continue
+        cam = pycolmap.Camera.create_from_model_name(0, name, 1.0, 1, 1)
+        names = [n.strip() for n in cam.params_info.split(",")]
+        positive = [i for i, n in enumerate(names) if n in ("f", "fx", "fy", "w", "h")]
+        out[int(mid)] = (name, len(names), positive)
+    return out
 
 
-def _probe(path: Path, timeout: float):
-    """Read the model once in a child process: pycolmap can loop forever on a
-    truncated binary file or abort the process on other damage."""
+CAMERA_MODELS = _camera_models()          # id -> (name, number of params, must be > 0)
+_MODEL_ID = {v[0]: k for k, v in CAMERA_MODELS.items()}
+INVALID_POINT3D = np.uint64(2**64 - 1)
+
+
+class _Reader:
+    """Bounds-checked little-endian reads from one binary file."""
+
+    def __init__(self, path: Path):
+        self.path, self.buf, self.o = path, path.read_bytes(), 0
+
+    def need(self, n, what):
+        if n < 0 or self.o + n > len(self.buf):
+            raise ModelError(f"{self.path}: truncated or corrupt ({what} runs past the end of the file)")
+
+    def take(self, dtype, count=1, what="record"):
+        dtype = np.dtype(dtype)
+        self.need(dtype.itemsize * count, what)
+        a = np.frombuffer(self.buf, dtype, count, self.o)
+        self.o += dtype.itemsize * count
+        return a
+
+    def one(self, dtype, what="record"):
+        return self.take(dtype, 1, what)[0]
+
+    def count(self, record_size, what):
+        n = int(self.one("<u8", f"the number of {what}"))
+        if n * record_size > len(self.buf) - self.o:
+            raise ModelError(f"{self.path}: corrupt: claims {n} {what}, more than the file can hold")
+        return n
+
+    def end(self):
+        if self.o != len(self.buf):
+            raise ModelError(f"{self.path}: corrupt: {len(self.buf) - self.o} bytes after the last record")
+
+
+def _lines(path: Path):
     try:
-        p = subprocess.run([sys.executable, "-c", _PROBE, str(path)], capture_output=True,
-                           text=True, timeout=timeout, env={**os.environ, "PYTHONWARNINGS": "ignore"})
-    except subprocess.TimeoutExpired:
-        raise ModelError(f"{path}: could not be read within {timeout:.0f} s (truncated or corrupt file?)") from None
-    if p.returncode != 0:
-        lines = [ln.strip() for ln in (p.stderr or "").splitlines() if ln.strip()]
-        msg = next((ln for ln in reversed(lines) if "Error" in ln or "Check failed" in ln),
-                   lines[-1] if lines else f"reader exited with code {p.returncode}")
-        raise ModelError(f"{path}: corrupt COLMAP model ({msg[:200]})")
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise ModelError(f"{path}: not a text file") from None
+    return text.splitlines()
 
 
-def read_model(path) -> pycolmap.Reconstruction:
-    """A validated `pycolmap.Reconstruction` from a binary or text model folder."""
+def _data_lines(lines):
+    """(line number, stripped line) of the non-comment lines, blank points lines kept
+    by the images reader itself."""
+    for i, ln in enumerate(lines, 1):
+        s = ln.strip()
+        if s and not s.startswith("#"):
+            yield i, s
+
+
+def _num(tok, path, ln, kind=float):
+    try:
+        return kind(tok)
+    except ValueError:
+        raise ModelError(f"{path}: line {ln}: {tok!r} is not a number") from None
+
+
+def _read_cameras(path: Path, fmt):
+    cams = {}
+    if fmt == "bin":
+        r = _Reader(path)
+        for _ in range(r.count(24, "cameras")):
+            cid, mid = int(r.one("<u4", "a camera id")), int(r.one("<i4", "a camera model"))
+            w, h = int(r.one("<u8", "a width")), int(r.one("<u8", "a height"))
+            if mid not in CAMERA_MODELS:
+                raise ModelError(f"{path}: camera {cid}: unknown camera model id {mid}")
+            params = r.take("<f8", CAMERA_MODELS[mid][1], f"camera {cid}'s parameters").copy()
+            if cid in cams:
+                raise ModelError(f"{path}: camera id {cid} appears twice")
+            cams[cid] = (mid, w, h, params)
+        r.end()
+        return cams
+    for ln, s in _data_lines(_lines(path)):
+        tok = s.split()
+        if len(tok) < 4:
+            raise ModelError(f"{path}: line {ln}: a camera needs CAMERA_ID MODEL WIDTH HEIGHT PARAMS")
+        cid = _num(tok[0], path, ln, int)
+        if tok[1] not in _MODEL_ID:
+            raise ModelError(f"{path}: line {ln}: unknown camera model {tok[1]!r}")
+        mid = _MODEL_ID[tok[1]]
+        w, h = _num(tok[2], path, ln, int), _num(tok[3], path, ln, int)
+        params = np.array([_num(t, path, ln) for t in tok[4:]])
+        if len(params) != CAMERA_MODELS[mid][1]:
+            raise ModelError(f"{path}: line {ln}: {tok[1]} takes {CAMERA_MODELS[mid][1]} parameters, "
+                             f"got {len(params)}")
+        if cid in cams:
+            raise ModelError(f"{path}: camera id {cid} appears twice")
+        cams[cid] = (mid, w, h, params)
+    return cams
+
+
+def _read_images(path: Path, fmt):
+    """{image_id: (q (4,), t (3,), camera_id, name, xy (n, 2), point3D_ids (n,) uint64)}."""
+    imgs = {}
+    if fmt == "bin":
+        r = _Reader(path)
+        for _ in range(r.count(73, "images")):
+            iid = int(r.one("<u4", "an image id"))
+            q, t = r.take("<f8", 4, "a pose").copy(), r.take("<f8", 3, "a pose").copy()
+            cid = int(r.one("<u4", "a camera id"))
+            end = r.buf.find(b"\0", r.o)
+            if end < 0:
+                raise ModelError(f"{path}: truncated or corrupt (image {iid}'s name has no end)")
+            try:
+                name = r.buf[r.o:end].decode()
+            except UnicodeDecodeError:
+                raise ModelError(f"{path}: corrupt (image {iid}'s name is not text)") from None
+            r.o = end + 1
+            n = r.count(24, f"points2D of image {iid}")
+            p = r.take([("xy", "<f8", 2), ("id", "<u8")], n, f"image {iid}'s points2D")
+            if iid in imgs:
+                raise ModelError(f"{path}: image id {iid} appears twice")
+            imgs[iid] = (q, t, cid, name, p["xy"], p["id"])
+        r.end()
+        return imgs
+    lines = _lines(path)
+    i = 0
+    while i < len(lines):
+        s = lines[i].strip()
+        i += 1
+        if not s or s.startswith("#"):
+            continue
+        ln, tok = i, s.split(maxsplit=9)
+        if len(tok) < 10:
+            raise ModelError(f"{path}: line {ln}: an image needs IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME")
+        iid = _num(tok[0], path, ln, int)
+        qt = np.array([_num(v, path, ln) for v in tok[1:8]])
+        cid = _num(tok[8], path, ln, int)
+        pts = lines[i].split() if i < len(lines) else []
+        i += 1
+        if len(pts) % 3:
+            raise ModelError(f"{path}: line {ln + 1}: POINTS2D must be triples X Y POINT3D_ID")
+        try:
+            a = np.array(pts, dtype=np.float64).reshape(-1, 3)
+            ids = np.array([int(v) for v in pts[2::3]], dtype=np.int64)
+        except ValueError:
+            raise ModelError(f"{path}: line {ln + 1}: POINTS2D holds something not a number") from None
+        if iid in imgs:
+            raise ModelError(f"{path}: image id {iid} appears twice")
+        imgs[iid] = (qt[:4], qt[4:], cid, tok[9], a[:, :2].copy(), ids.astype(np.uint64))
+    return imgs
+
+
+@njit(cache=True)
+def _scan_points3D(buf):
+    """Offsets and track lengths of the records of points3D.bin (u64 count,
+    then per point: u64 id, 3 f64 xyz, 3 u8 rgb, f64 error, u64 track length,
+    track length x (u32 image_id, u32 point2D_idx)); a negative length where
+    the file is truncated or corrupt."""
+    if len(buf) < 8:
+        return np.empty(0, np.int64), np.full(1, -1, np.int64)
+    n = buf[0:8].view(np.uint64)[0]
+    if n > (len(buf) - 8) // 51:
+        return np.empty(0, np.int64), np.full(1, -1, np.int64)
+    head = np.empty(n, np.int64)
+    length = np.empty(n, np.int64)
+    o = 8
+    for k in range(n):
+        if o + 51 > len(buf):
+            return head[:k], np.full(1, -1, np.int64)
+        head[k] = o
+        L = buf[o + 43:o + 51].view(np.uint64)[0]
+        if L > (len(buf) - o - 51) // 8:
+            return head[:k], np.full(1, -1, np.int64)
+        length[k] = L
+        o += 51 + 8 * np.int64(L)
+    if o != len(buf):
+        return head, np.full(1, -2, np.int64)
+    return head, length
+
+
+def _read_points3D(path: Path, fmt):
+    """ids (T,) uint64, xyz (T, 3), rgb (T, 3) uint8, ptr (T+1,), track
+    elements (M, 2) uint32 (image_id, point2D_idx), in file order."""
+    if fmt == "bin":
+        buf = np.fromfile(path, np.uint8)
+        head, length = _scan_points3D(buf)
+        if len(length) == 1 and length[0] < 0:
+            what = "bytes after the last record" if length[0] == -2 else "a record runs past the end"
+            raise ModelError(f"{path}: truncated or corrupt ({what})")
+        ptr = np.concatenate([[0], np.cumsum(length)]).astype(np.int64)
+        T, M = len(head), int(ptr[-1])
+        ids, xyz, rgb = np.empty(T, np.uint64), np.empty((T, 3)), np.empty((T, 3), np.uint8)
+        el = np.empty((M, 2), np.uint32)
+        _gather_points3D(buf, head, length, ptr, ids, xyz, rgb, el)
+        return ids, xyz, rgb, ptr, el
+    ids, xyz, rgb, lens, els = [], [], [], [], []
+    for ln, s in _data_lines(_lines(path)):
+        tok = s.split()
+        if len(tok) < 8 or (len(tok) - 8) % 2:
+            raise ModelError(f"{path}: line {ln}: a point needs POINT3D_ID X Y Z R G B ERROR and "
+                             "(IMAGE_ID, POINT2D_IDX) pairs")
+        try:
+            ids.append(int(tok[0]))
+            xyz.append([float(v) for v in tok[1:4]])
+            rgb.append([int(v) for v in tok[4:7]])
+            float(tok[7])
+            e = [int(v) for v in tok[8:]]
+        except ValueError:
+            raise ModelError(f"{path}: line {ln}: holds something not a number") from None
+        if not all(0 <= v < 2**32 for v in e) or not all(0 <= v <= 255 for v in rgb[-1]):
+            raise ModelError(f"{path}: line {ln}: an id, index or colour out of range")
+        lens.append(len(e) // 2)
+        els.extend(e)
+    if any(not 0 <= i < 2**64 for i in ids):
+        raise ModelError(f"{path}: a point3D id out of range (COLMAP ids are unsigned 64-bit)")
+    ptr = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+    return (np.array(ids, np.uint64), np.array(xyz, np.float64).reshape(-1, 3),
+            np.array(rgb, np.uint8).reshape(-1, 3), ptr, np.array(els, np.uint32).reshape(-1, 2))
+
+
+def _check_rigs_frames(path: Path, fmt):
+    """Structure of rigs and frames (binary layouts checked record by record;
+    text ones are left to pycolmap's parser, which reports errors)."""
+    if fmt != "bin":
+        return
+    rigs = path / "rigs.bin"
+    if rigs.is_file():
+        r = _Reader(rigs)
+        for _ in range(r.count(16, "rigs")):
+            r.take("<u4", 1, "a rig id")
+            n = int(r.one("<u4", "a rig's sensor count"))
+            if n > 0:
+                r.take("<u4", 2, "a reference sensor")
+            for _ in range(max(n - 1, 0)):
+                r.take("<u4", 2, "a sensor")
+                if r.one("u1", "a sensor"):
+                    pose = r.take("<f8", 7, "a sensor pose")
+                    if not np.isfinite(pose).all():
+                        raise ModelError(f"{rigs}: a sensor pose is not finite")
+        r.end()
+    frames = path / "frames.bin"
+    if frames.is_file():
+        r = _Reader(frames)
+        for _ in range(r.count(68, "frames")):
+            fid = int(r.take("<u4", 2, "a frame id")[0])
+            pose = r.take("<f8", 7, "a frame pose")
+            if not np.isfinite(pose).all():
+                raise ModelError(f"{frames}: frame {fid}: its pose is not finite")
+            n = int(r.one("<u4", "a frame's data count"))
+            r.take("<u4", 4 * n, "a frame's data ids")
+        r.end()
+
+
+def _some(names, n=3):
+    names = list(names)
+    return ", ".join(map(str, names[:n])) + (f" and {len(names) - n} more" if len(names) > n else "")
+
+
+def read_files(path) -> dict:
+    """The model at `path` parsed and validated (see above): cameras
+    {id: (model_id, width, height, params)}, images {id: (q, t, camera_id,
+    name, xy, point3D_ids)}, points3D arrays (ids, xyz, rgb, ptr, elements)."""
     path = Path(path)
-    model_format(path)
-    size = sum((path / f).stat().st_size for f in os.listdir(path) if (path / f).is_file())
-    _probe(path, timeout=10.0 + size / 20e6)
+    fmt = model_format(path)
+    cams = _read_cameras(path / f"cameras.{fmt}", fmt)
+    imgs = _read_images(path / f"images.{fmt}", fmt)
+    pts = _read_points3D(path / f"points3D.{fmt}", fmt)
+    _check_rigs_frames(path, fmt)
+    where = path / f"cameras.{fmt}"
+    for cid, (mid, w, h, params) in cams.items():
+        name, _, positive = CAMERA_MODELS[mid]
+        if not (0 <= cid < 2**32):
+            raise ModelError(f"{where}: camera id {cid} out of range")
+        if not (0 < w < 2**31 and 0 < h < 2**31):
+            raise ModelError(f"{where}: camera {cid}: size {w}x{h} is not a positive image size")
+        if not np.isfinite(params).all():
+            raise ModelError(f"{where}: camera {cid} ({name}): a parameter is not finite")
+        if not (params[positive] > 0).all():
+            raise ModelError(f"{where}: camera {cid} ({name}): its focal length must be positive")
+    where = path / f"images.{fmt}"
+    bad_pose, bad_cam = [], []
+    for iid, (q, t, cid, name, xy, _) in imgs.items():
+        if not (0 <= iid < 2**32):
+            raise ModelError(f"{where}: image id {iid} out of range (COLMAP ids are unsigned 32-bit)")
+        if not (np.isfinite(q).all() and np.isfinite(t).all() and q @ q > 1e-12):
+            bad_pose.append(name or iid)
+        if cid not in cams:
+            bad_cam.append(name or iid)
+    if bad_pose:
+        raise ModelError(f"{where}: image {_some(bad_pose)}: the pose is not finite or its "
+                         "quaternion is zero")
+    if bad_cam:
+        raise ModelError(f"{where}: image {_some(bad_cam)}: its camera is not in cameras.{fmt}")
+    ids, xyz, rgb, ptr, el = pts
+    where = path / f"points3D.{fmt}"
+    if len(np.unique(ids)) != len(ids):
+        raise ModelError(f"{where}: a point3D id appears twice")
+    if len(el):
+        iids = np.array(sorted(imgs), np.int64)
+        n2d = np.array([len(imgs[i][4]) for i in iids], np.int64)
+        e_img = el[:, 0].astype(np.int64)
+        pos = np.searchsorted(iids, e_img)
+        pos_c = np.minimum(pos, len(iids) - 1)
+        unknown = (len(iids) == 0) | (iids[pos_c] != e_img)
+        if unknown.any():
+            raise ModelError(f"{where}: a track names image {int(e_img[unknown][0])}, which is not "
+                             f"in images.{fmt}")
+        over = el[:, 1].astype(np.int64) >= n2d[pos_c]
+        if over.any():
+            k = int(np.flatnonzero(over)[0])
+            raise ModelError(f"{where}: a track names point2D {int(el[k, 1])} of image "
+                             f"{int(e_img[k])}, which has only {int(n2d[pos_c[k]])}")
+    return {"format": fmt, "cameras": cams, "images": imgs, "points3D": pts}
+
+
+def read_model(path, need_points=True, with_arrays=False):
+    """A validated `pycolmap.Reconstruction` from a binary or text model
+    folder; with_arrays: (reconstruction, `track_arrays` of its files)."""
+    path = Path(path)
+    files = read_files(path)
+    if need_points and len(files["points3D"][0]) == 0:
+        raise ModelError(f"{path}: the model has no 3D points to retriangulate")
+    if not files["images"]:
+        raise ModelError(f"{path}: the model has no images")
     rec = pycolmap.Reconstruction()
     try:
         rec.read(str(path))
     except Exception as e:  # pycolmap raises plain RuntimeError/ValueError
         raise ModelError(f"{path}: {str(e).splitlines()[0][:200]}") from None
-    if rec.num_points3D() == 0:
-        raise ModelError(f"{path}: the model has no 3D points to retriangulate")
     if rec.num_reg_images() == 0:
         raise ModelError(f"{path}: the model has no registered images")
-    return rec
+    return (rec, track_arrays(files)) if with_arrays else rec
 
 
 def with_points(rec: pycolmap.Reconstruction, point_ids, xyz, colors, tracks, errors):
@@ -93,38 +404,42 @@ def with_points(rec: pycolmap.Reconstruction, point_ids, xyz, colors, tracks, er
     return out
 
 
+def to_reconstruction(rec: pycolmap.Reconstruction, result) -> pycolmap.Reconstruction:
+    """A copy of `rec` whose points3D are those of `result` (an
+    `angtri.retriangulate` result): ids kept, tracks = inlier observations,
+    colours from the input points, errors = mean reprojection error."""
+    from .cameras import reprojection_errors
+    obs, tr = result.observations, result.tracks
+    kept = np.flatnonzero(tr.kept)
+    rep = reprojection_errors(rec, obs, np.nan_to_num(tr.points))
+    row_track = obs.row_track
+    n_in = np.bincount(row_track, tr.inlier, minlength=len(tr.kept))
+    err = np.bincount(row_track, np.where(tr.inlier, rep, 0.0), minlength=len(tr.kept)) / np.maximum(n_in, 1)
+    return with_points(rec, obs.point_ids[kept], tr.points[kept], obs.rgb[kept],
+                       inlier_tracks(obs, tr.inlier, kept), err[kept])
+
+
+def inlier_tracks(obs, inlier, kept):
+    """For each kept track, its inlier observations as (image_id, point2D_idx)."""
+    out = []
+    for k in kept:
+        s = slice(obs.ptr[k], obs.ptr[k + 1])
+        m = inlier[s]
+        out.append(list(zip(obs.image_ids[s][m], obs.point2D_idx[s][m])))
+    return out
+
+
 # --- bulk arrays of a model -------------------------------------------------
 # pycolmap exposes observations one Python object at a time (about 1 us per
-# point2D), which dominates a million-observation model. Its own binary
-# writer is fast, so `model_arrays` has pycolmap write the model to a
-# temporary folder and reads the documented binary layout back as arrays.
-
-_I32, _U64, _F64 = np.dtype("<i4"), np.dtype("<u8"), np.dtype("<f8")
-_POINT2D = np.dtype([("xy", "<f8", 2), ("point3D_id", "<i8")])
-
-
-@njit(cache=True)
-def _scan_points3D(buf):
-    """Offsets of each record of points3D.bin (u64 count, then per point:
-    u64 id, 3 f64 xyz, 3 u8 rgb, f64 error, u64 track length, and
-    track length x (u32 image_id, u32 point2D_idx))."""
-    n = buf[0:8].view(np.uint64)[0]
-    head = np.empty(n, np.int64)
-    length = np.empty(n, np.int64)
-    o = 8
-    for k in range(n):
-        head[k] = o
-        L = buf[o + 43:o + 51].view(np.int64)[0]
-        length[k] = L
-        o += 51 + 8 * L
-    return head, length
-
+# point2D), which dominates a million-observation model; the arrays come from
+# the files instead (`read_files`), for a model given as a Reconstruction by
+# way of pycolmap's own fast binary writer.
 
 @njit(cache=True)
 def _gather_points3D(buf, head, length, ptr, ids, xyz, rgb, elements):
     for k in range(len(head)):
         o = head[k]
-        ids[k] = buf[o:o + 8].view(np.int64)[0]
+        ids[k] = buf[o:o + 8].view(np.uint64)[0]
         xyz[k] = buf[o + 8:o + 32].view(np.float64)
         rgb[k] = buf[o + 32:o + 35]
         e = buf[o + 51:o + 51 + 8 * length[k]].view(np.uint32)
@@ -133,41 +448,35 @@ def _gather_points3D(buf, head, length, ptr, ids, xyz, rgb, elements):
             elements[ptr[k] + j, 1] = e[2 * j + 1]
 
 
+def track_arrays(files) -> dict:
+    """The tracks and keypoints of a `read_files` result as arrays, points
+    sorted by id: point_ids (T,) uint64, xyz (T, 3), rgb (T, 3) uint8, ptr
+    (T+1,) CSR offsets, image_ids, point2D_idx (M,) int64 and xy (M, 2) of
+    each track element."""
+    ids, xyz, rgb, ptr, el = files["points3D"]
+    order = np.argsort(ids, kind="stable")
+    L = np.diff(ptr)[order]
+    new_ptr = np.concatenate([[0], np.cumsum(L)]).astype(np.int64)
+    src = np.repeat(ptr[:-1][order] - new_ptr[:-1], L) + np.arange(int(new_ptr[-1]))
+    el = el[src]
+    imgs = files["images"]
+    iids = np.array(sorted(imgs), np.int64)
+    first = np.concatenate([[0], np.cumsum([len(imgs[i][4]) for i in iids])]).astype(np.int64)
+    all_xy = np.concatenate([imgs[i][4] for i in iids] + [np.empty((0, 2))])
+    image_ids = el[:, 0].astype(np.int64)
+    p2d = el[:, 1].astype(np.int64)
+    xy = all_xy[first[np.searchsorted(iids, image_ids)] + p2d] if len(el) else np.empty((0, 2))
+    return dict(point_ids=ids[order], xyz=xyz[order], rgb=rgb[order], ptr=new_ptr,
+                image_ids=image_ids, point2D_idx=p2d, xy=xy)
+
+
 def model_arrays(rec: pycolmap.Reconstruction) -> dict:
-    """The tracks and keypoints of `rec` as arrays, points sorted by id:
-    point_ids (T,), xyz (T, 3), rgb (T, 3) uint8, ptr (T+1,) CSR offsets,
-    image_ids, point2D_idx (M,) and xy (M, 2) of each track element."""
+    """`track_arrays` of a `pycolmap.Reconstruction` (written to a temporary
+    folder by pycolmap, read back by `read_files`)."""
     import tempfile
     with tempfile.TemporaryDirectory(prefix="angtri-") as tmp:
         rec.write_binary(tmp)
-        pts = np.fromfile(os.path.join(tmp, "points3D.bin"), np.uint8)
-        imgs = open(os.path.join(tmp, "images.bin"), "rb").read()
-    head, length = _scan_points3D(pts)
-    order = np.argsort(pts[head[:, None] + np.arange(8)].copy().view(np.int64).ravel(), kind="stable")
-    head, length = head[order], length[order]
-    ptr = np.concatenate([[0], np.cumsum(length)]).astype(np.int64)
-    T, M = len(head), int(ptr[-1])
-    ids, xyz, rgb = np.empty(T, np.int64), np.empty((T, 3)), np.empty((T, 3), np.uint8)
-    el = np.empty((M, 2), np.uint32)
-    _gather_points3D(pts, head, length, ptr, ids, xyz, rgb, el)
-
-    # images.bin: u64 count; per image: i32 id, 4 f64 qvec, 3 f64 tvec,
-    # i32 camera id, NUL-terminated name, u64 n, n x (f64 x, f64 y, i64 id).
-    keypoints, start, total, o = [], {}, 0, 8
-    for _ in range(int(np.frombuffer(imgs, _U64, 1)[0])):
-        image_id = int(np.frombuffer(imgs, _I32, 1, o)[0])
-        o = imgs.index(b"\0", o + 64) + 1
-        n = int(np.frombuffer(imgs, _U64, 1, o)[0])
-        start[image_id], total = total, total + n
-        keypoints.append(np.frombuffer(imgs, _POINT2D, n, o + 8)["xy"])
-        o += 8 + n * _POINT2D.itemsize
-    image_ids = el[:, 0].astype(np.int64)
-    p2d = el[:, 1].astype(np.int64)
-    first = np.zeros(max(start, default=0) + 1, np.int64)
-    first[list(start)] = list(start.values())
-    xy = np.concatenate(keypoints + [np.empty((0, 2))])[first[image_ids] + p2d]
-    return dict(point_ids=ids, xyz=xyz, rgb=rgb, ptr=ptr, image_ids=image_ids,
-                point2D_idx=p2d, xy=xy)
+        return track_arrays(read_files(tmp))
 
 
 def group(keys):

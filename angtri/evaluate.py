@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from . import synthetic
-from .triangulate import triangulate_world
+from .twoview import triangulate_world
 
 METHODS = ("midpoint", "dlt", "hs_l2", "lindstrom", "l1", "l2", "linf")
 OURS = ("l1", "l2", "linf")

@@ -1,128 +1,240 @@
 """OpenCV features and pose-aware matching of an image pair, on rays.
 
-Matching works on unit rays, so every COLMAP camera model (fisheye beyond
-90 degrees and 360-degree panoramas included) is treated alike:
+`features(img)` runs once per image; `match(f0, f1, cam0, cam1, R, t)` for any
+pair with known cameras and relative pose (x1 = R x0 + t). Everything works
+on unit rays and camera projection, so every COLMAP camera model (fisheye
+beyond 90 degrees and 360-degree panoramas included) is treated alike.
 
-- candidates of a keypoint are the keypoints of the other image whose rays
-  can be made coplanar with the baseline by moving one ray by at most `tol`
-  (the paper's L1 correction, Lemma 2: |[t, m0, m1]| <= sin(tol) max(|t x m0|,
-  |t x m1|) for unit t, m0 = R f0, m1 = f1) and that meet in front of both
-  cameras (or are parallel within a few tol, i.e. far away);
-- the best candidate by descriptor distance must pass Lowe's ratio test
-  against the second best candidate (not against the whole image), in both
-  directions, and the two directions must agree (mutual best).
+The matcher ("verified", the default) runs these stages, each counted:
+1. candidates: keypoints of the other image whose rays one move of at most
+   `tol` makes coplanar with the baseline (the paper's L1 correction, Lemma 2:
+   |[t, m0, m1]| <= sin(tol) max(|t x m0|, |t x m1|) for unit t, m0 = R f0,
+   m1 = f1) and that meet in front of both cameras (or are near-parallel);
+   searched in buckets of epipolar-plane angle, which gives exactly the
+   brute-force candidates;
+2. mutual: the best candidate by descriptor in both directions, with a
+   ratio test against the second-best candidate as a safety net;
+3. triangulated: the method and the discard rules, and a reprojection error
+   under `max_px` in both images;
+4. orientation/scale: keypoint 1's orientation and scale predicted from
+   keypoint 0's through the local plane at the point (normal to ray 0); the
+   residual, relative to the consensus of the 8 nearest matches, within
+   20 degrees and 0.35 octaves;
+5. dense: a 9x9 patch warped by that plane, slid along the epipolar line
+   (+-8 px) in the other image, NCC over the window and its four halves,
+   both ways: every profile must peak within 1 px of the match;
+6. depth support: at least 4 of the 16 nearest survivors in image 0 at a
+   depth within 2% of the point's own.
+The "fast" matcher stops after stage 2 (the behaviour of angtri 0.1).
 """
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit, prange
 
-from .cameras import cam_rays
+from .cameras import cam_rays, project
 
 FEATURES = ("sift", "orb", "akaze", "brisk")
+MATCHERS = ("verified", "fast")
+UPSAMPLE_BELOW = 1600   # SIFT on the image upsampled x2 when its longer side is shorter
+CONTRAST = 0.01         # SIFT DoG contrast threshold (COLMAP: 0.02 on its own scale space)
 
 
-def detect(img, kind="sift", max_features=8192):
-    """Keypoints (N, 2) pixels (COLMAP convention: pixel centres at +0.5) and
-    float32 descriptors (binary ones unpacked to 0/1, so that squared L2 is
-    the Hamming distance). Returns (xy, desc, binary)."""
+@dataclass
+class Features:
+    """Keypoints of one image. xy (N, 2) pixels, COLMAP convention (the
+    centre of the top-left pixel is (0.5, 0.5)); desc (N, D) uint8 (RootSIFT
+    scaled to 0..255 as COLMAP stores it, or the bits of a binary
+    descriptor); angle (N,) radians (image axes, y down; NaN when the
+    detector has none); scale (N,) keypoint diameter in pixels; gray (H, W)
+    uint8, for the dense check; binary: Hamming-type descriptor."""
+    xy: np.ndarray
+    desc: np.ndarray
+    angle: np.ndarray
+    scale: np.ndarray
+    gray: np.ndarray
+    binary: bool = False
+    upsampled: bool = False
+
+    def __len__(self):
+        return len(self.xy)
+
+
+def features(img, kind="sift", max_features=None, upsample=None) -> Features:
+    """Detect and describe keypoints of a BGR (or gray) uint8 image.
+
+    SIFT (default): contrast threshold 0.01; on images whose longer side is
+    under UPSAMPLE_BELOW px the image is upsampled x2 first (finer, more
+    repeatable keypoints on small sharp images; full-resolution photos
+    have enough without it), keypoints mapped back to the original pixels.
+    max_features: default 32768 for SIFT, 8192 for the others.
+    """
     import cv2
-    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    h, w = gray.shape
+    if upsample is None:
+        upsample = kind == "sift" and max(h, w) < UPSAMPLE_BELOW
+    if max_features is None:
+        max_features = 32768 if kind == "sift" else 8192
+    src = cv2.resize(gray, (2 * w, 2 * h), interpolation=cv2.INTER_LINEAR) if upsample else gray
     if kind == "sift":
-        # contrastThreshold 0.02: the DoG peak threshold of COLMAP (0.02 / 3 per layer)
-        det = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.02)
+        det = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=CONTRAST)
     elif kind == "orb":
         det = cv2.ORB_create(nfeatures=max_features)
     elif kind in ("akaze", "brisk"):  # in xfeatures2d since OpenCV 5
         name = {"akaze": "AKAZE_create", "brisk": "BRISK_create"}[kind]
-        det = getattr(cv2, name, None) or getattr(cv2.xfeatures2d, name)
-        det = det()
+        det = (getattr(cv2, name, None) or getattr(cv2.xfeatures2d, name))()
     else:
         raise ValueError(f"unknown features {kind!r}; choose from {', '.join(FEATURES)}")
-    kps, desc = det.detectAndCompute(gray, None)
+    kps, desc = det.detectAndCompute(src, None)
+    binary = kind != "sift"
     if desc is None or not kps:
-        return np.empty((0, 2)), np.empty((0, 128), np.float32), kind != "sift"
+        return Features(np.empty((0, 2)), np.empty((0, 256 if binary else 128), np.uint8),
+                        np.empty(0), np.empty(0), gray, binary, upsample)
     if len(kps) > max_features:  # detectors without a feature budget
         keep = np.argsort([-k.response for k in kps], kind="stable")[:max_features]
         kps, desc = [kps[i] for i in keep], desc[keep]
-    xy = np.array([k.pt for k in kps], dtype=np.float64) + 0.5
-    binary = desc.dtype == np.uint8 and kind != "sift"
+    f = 2.0 if upsample else 1.0
+    # OpenCV puts pixel centres at integers; resize maps x_up = 2 x + 0.5.
+    xy = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) / f
+    angle = np.radians([k.angle if k.angle >= 0 else np.nan for k in kps])
+    scale = np.array([k.size for k in kps], dtype=np.float64) / f
     if binary:
-        desc = np.unpackbits(desc, axis=1).astype(np.float32)
-    else:  # RootSIFT (Arandjelovic & Zisserman 2012), as COLMAP normalises SIFT
-        desc = np.sqrt(desc.astype(np.float32) / np.maximum(desc.sum(1, keepdims=True, dtype=np.float32), 1e-12))
-    return xy, np.ascontiguousarray(desc), binary
+        desc = np.unpackbits(desc, axis=1)
+    else:  # RootSIFT (Arandjelovic & Zisserman 2012), stored as COLMAP does
+        d = desc.astype(np.float32)
+        d = np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-12))
+        desc = np.minimum(np.round(512 * d), 255).astype(np.uint8)
+    return Features(xy, np.ascontiguousarray(desc), angle, scale, gray, binary, upsample)
+
+
+# --- stage 1-2: candidates along the epipolar planes, mutual best ------------------
+
+@njit(cache=True)
+def _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q_is_0, q, k):
+    """The L1 test and the cheirality test of query q against target k."""
+    triple = cq[q, 0] * mk[k, 0] + cq[q, 1] * mk[k, 1] + cq[q, 2] * mk[k, 2]
+    if abs(triple) > sin_tol * max(sq[q], sk[k]):
+        return False
+    # z = m1 x m0: the closest points of the two rays have depths of the
+    # signs of z . (t x m1) (ray 0) and z . (t x m0) (ray 1).
+    if q_is_0:
+        z0 = mk[k, 1] * mq[q, 2] - mk[k, 2] * mq[q, 1]
+        z1 = mk[k, 2] * mq[q, 0] - mk[k, 0] * mq[q, 2]
+        z2 = mk[k, 0] * mq[q, 1] - mk[k, 1] * mq[q, 0]
+    else:
+        z0 = mq[q, 1] * mk[k, 2] - mq[q, 2] * mk[k, 1]
+        z1 = mq[q, 2] * mk[k, 0] - mq[q, 0] * mk[k, 2]
+        z2 = mq[q, 0] * mk[k, 1] - mq[q, 1] * mk[k, 0]
+    if z0 * z0 + z1 * z1 + z2 * z2 > sin_far * sin_far:
+        ck0 = t[1] * mk[k, 2] - t[2] * mk[k, 1]
+        ck1 = t[2] * mk[k, 0] - t[0] * mk[k, 2]
+        ck2 = t[0] * mk[k, 1] - t[1] * mk[k, 0]
+        u = z0 * cq[q, 0] + z1 * cq[q, 1] + z2 * cq[q, 2]
+        v = z0 * ck0 + z1 * ck1 + z2 * ck2
+        if not (u > 0 and v > 0):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _dist(dq, dk, q, k):
+    d = 0
+    for j in range(dq.shape[1]):
+        e = np.int32(dq[q, j]) - np.int32(dk[k, j])
+        d += e * e
+    return d
 
 
 @njit(parallel=True, cache=True)
-def _best_two(mq, cq, sq, mk, sk, t, dq, dk, sin_tol, sin_far, q_is_0,
-              out_best, out_d1, out_d2, out_n):
-    """For each query ray, its two nearest candidates by descriptor
-    (squared L2), and how many candidates it had.
-
-    mq, mk: unit rays (camera 1 frame) of queries and targets, t the unit
-    baseline (x1 = R x0 + t); cq = t x mq, sq = |cq|, sk = |t x mk|. A target
-    is a candidate when the L1 correction angle is within tol and the rays
-    meet in front of both cameras or are within sin_far of parallel.
-    """
+def _best_two(mq, cq, sq, phq, mk, sk, order, phk_sorted, near, s_cut, t, dq, dk,
+              sin_tol, sin_far, q_is_0, out_best, out_d1, out_d2, out_n):
+    """For each query ray its two nearest candidates by descriptor (squared
+    L2) and its number of candidates. Targets with |t x m| >= s_cut are
+    visited in order of epipolar-plane angle (phk_sorted, angles in [0, pi))
+    within a window that holds every candidate; the few near the epipole
+    (`near`) are always visited."""
+    nk = len(order)
     for q in prange(mq.shape[0]):
         best, d1, d2, n = -1, np.inf, np.inf, 0
-        for k in range(mk.shape[0]):
-            triple = cq[q, 0] * mk[k, 0] + cq[q, 1] * mk[k, 1] + cq[q, 2] * mk[k, 2]
-            if abs(triple) > sin_tol * max(sq[q], sk[k]):
-                continue
-            # z = m1 x m0: the closest points of the two rays have depths of
-            # the signs of z . (t x m1) (ray 0) and z . (t x m0) (ray 1).
-            if q_is_0:
-                z0 = mk[k, 1] * mq[q, 2] - mk[k, 2] * mq[q, 1]
-                z1 = mk[k, 2] * mq[q, 0] - mk[k, 0] * mq[q, 2]
-                z2 = mk[k, 0] * mq[q, 1] - mk[k, 1] * mq[q, 0]
+        b = sin_tol / max(min(sq[q], s_cut), 1e-300)
+        if b >= 1.0:
+            ranges = ((0.0, np.pi), (0.0, 0.0))
+        else:
+            w = math.asin(b)
+            lo, hi = phq[q] - w, phq[q] + w
+            if lo < 0:
+                ranges = ((0.0, hi), (lo + np.pi, np.pi))
+            elif hi > np.pi:
+                ranges = ((lo, np.pi), (0.0, hi - np.pi))
             else:
-                z0 = mq[q, 1] * mk[k, 2] - mq[q, 2] * mk[k, 1]
-                z1 = mq[q, 2] * mk[k, 0] - mq[q, 0] * mk[k, 2]
-                z2 = mq[q, 0] * mk[k, 1] - mq[q, 1] * mk[k, 0]
-            if z0 * z0 + z1 * z1 + z2 * z2 > sin_far * sin_far:
-                ck0 = t[1] * mk[k, 2] - t[2] * mk[k, 1]
-                ck1 = t[2] * mk[k, 0] - t[0] * mk[k, 2]
-                ck2 = t[0] * mk[k, 1] - t[1] * mk[k, 0]
-                u = z0 * cq[q, 0] + z1 * cq[q, 1] + z2 * cq[q, 2]
-                v = z0 * ck0 + z1 * ck1 + z2 * ck2
-                if not (u > 0 and v > 0):
+                ranges = ((lo, hi), (0.0, 0.0))
+        for r in range(3):
+            if r < 2:
+                a, z = ranges[r]
+                if not z > a:
                     continue
-            n += 1
-            d = 0.0
-            for j in range(dq.shape[1]):
-                e = dq[q, j] - dk[k, j]
-                d += e * e
-            if d < d1:
-                best, d2, d1 = k, d1, d
-            elif d < d2:
-                d2 = d
+                i0 = np.searchsorted(phk_sorted, a)
+                i1 = np.searchsorted(phk_sorted, z, side="right")
+                count = i1 - i0
+            else:
+                i0, count = 0, len(near)
+            for j in range(count):
+                k = order[i0 + j] if r < 2 else near[j]
+                if not _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q_is_0, q, k):
+                    continue
+                n += 1
+                d = _dist(dq, dk, q, k)
+                if d < d1:
+                    best, d2, d1 = k, d1, d
+                elif d < d2:
+                    d2 = d
         out_best[q], out_d1[q], out_d2[q], out_n[q] = best, d1, d2, n
+    return nk
+
+
+def _plane_angles(c, t):
+    """Angle in [0, pi) of each epipolar plane (normal c = t x m) about t."""
+    u = np.cross(t, [1.0, 0, 0] if abs(t[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(t, u)
+    return np.mod(np.arctan2(c @ v, c @ u), np.pi)
 
 
 def epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.7, binary=False):
     """Mutual, ratio-tested best matches among epipolar candidates.
 
-    f0 (N0, 3), f1 (N1, 3) rays of cameras 0 and 1; d0, d1 float32
-    descriptors; x1 = R x0 + t; tol radians. Returns (i0, i1, n_candidates)
-    with n_candidates per keypoint of image 0.
+    f0 (N0, 3), f1 (N1, 3) rays of cameras 0 and 1; d0, d1 uint8 (or any
+    integer-valued) descriptors; x1 = R x0 + t; tol radians. Returns (i0, i1,
+    n_candidates) with n_candidates per keypoint of image 0.
     """
     def unit(v):
-        v = np.asarray(v, dtype=np.float64)
+        v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
         return np.ascontiguousarray(v / np.linalg.norm(v, axis=-1, keepdims=True))
-    t = unit(t)
+    d0 = np.ascontiguousarray(np.asarray(d0).astype(np.uint8, copy=False))
+    d1 = np.ascontiguousarray(np.asarray(d1).astype(np.uint8, copy=False))
+    t = unit(t)[0]
     m0, m1 = unit(np.asarray(f0) @ np.asarray(R).T), unit(f1)
     c0, c1 = np.cross(t, m0), np.cross(t, m1)
     s0, s1 = np.linalg.norm(c0, axis=1), np.linalg.norm(c1, axis=1)
+    ph0, ph1 = _plane_angles(c0, t), _plane_angles(c1, t)
     sin_tol, sin_far = math.sin(tol), math.sin(min(4 * tol, math.pi / 2))
+    s_cut = min(1.0, 20 * sin_tol)
     out = []
-    for mq, cq, sq, mk, sk, dq, dk, q0 in ((m0, c0, s0, m1, s1, d0, d1, True),
-                                           (m1, c1, s1, m0, s0, d1, d0, False)):
+    for mq, cq, sq, pq, mk, sk, pk, dq, dk, q0 in ((m0, c0, s0, ph0, m1, s1, ph1, d0, d1, True),
+                                                   (m1, c1, s1, ph1, m0, s0, ph0, d1, d0, False)):
         n = len(mq)
+        far = np.flatnonzero(sk >= s_cut)
+        order = far[np.argsort(pk[far], kind="stable")]
+        near = np.flatnonzero(~(sk >= s_cut))
         best, e1, e2, cnt = np.empty(n, np.int64), np.empty(n), np.empty(n), np.empty(n, np.int64)
-        _best_two(mq, np.ascontiguousarray(cq), sq, mk, sk, t, dq, dk, sin_tol, sin_far, q0,
-                  best, e1, e2, cnt)
+        if n and len(mk):
+            _best_two(mq, np.ascontiguousarray(cq), sq, pq, mk, sk, order,
+                      np.ascontiguousarray(pk[order]), near, s_cut, t, dq, dk, sin_tol, sin_far, q0,
+                      best, e1, e2, cnt)
+        else:
+            best[:], cnt[:] = -1, 0
         # Lowe's ratio on distances: squared L2 for float descriptors,
         # Hamming (the squared L2 of the unpacked bits) for binary ones.
         passes = (e1 < ratio * e2) if binary else (e1 < ratio * ratio * e2)
@@ -139,3 +251,281 @@ def pixel_angle(cam):
     c = np.array([[cam.width / 2, cam.height / 2], [cam.width / 2 + 1, cam.height / 2]])
     r = cam_rays(cam, c)
     return float(np.arctan2(np.linalg.norm(np.cross(r[0], r[1])), r[0] @ r[1]))
+
+
+# --- stage 4-6: verification through the local plane ---------------------------------
+
+def local_geometry(cam0, cam1, R, t, xy0, X0, h=0.5):
+    """Per match: the 2x2 Jacobian J (pixels of image 0 -> image 1) of the
+    plane through X0 (camera 0 frame) normal to ray 0, and the unit
+    epipolar directions e1 (image 1, at the projection of X0) and e0 (image
+    0): how each image point moves as the depth along the other ray grows."""
+    n = len(xy0)
+    r0 = cam_rays(cam0, xy0)
+    depth = np.linalg.norm(X0, axis=1)
+    nrm = r0                                     # plane normal (unit)
+    off = np.array([[h, 0.0], [0.0, h]])
+    x1c = project(cam1, X0 @ R.T + t, check_cheirality=False)
+    J = np.empty((n, 2, 2))
+    for a in range(2):
+        ra = cam_rays(cam0, xy0 + off[a])
+        lam = (nrm * X0).sum(1) / (nrm * ra).sum(1)
+        Y = ra * lam[:, None]
+        J[:, :, a] = (project(cam1, Y @ R.T + t, check_cheirality=False) - x1c) / h
+    step = 1e-3 * depth[:, None]
+    x1f = project(cam1, (X0 + step * r0) @ R.T + t, check_cheirality=False)
+    e1 = x1f - x1c
+    # ray 1 in camera 0's frame, from camera 1's centre c1 = -R^T t
+    c1 = -(R.T @ t)
+    r1 = X0 - c1
+    r1 /= np.linalg.norm(r1, axis=1, keepdims=True)
+    x0c = project(cam0, X0, check_cheirality=False)
+    e0 = project(cam0, X0 + step * r1, check_cheirality=False) - x0c
+    unit = lambda v: v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)  # noqa: E731
+    return J, unit(e1), unit(e0)
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def orientation_scale_residuals(f0, f1, i0, i1, J, k=8):
+    """(dtheta radians, dlog2 scale) of each match against the prediction
+    through J, each relative to the consensus (circular mean / median) of
+    its k nearest matches in image 0."""
+    from scipy.spatial import cKDTree
+    a0, a1 = f0.angle[i0], f1.angle[i1]
+    d = np.stack([np.cos(a0), np.sin(a0)], 1)
+    p = np.einsum("nij,nj->ni", J, d)
+    dth = _wrap(a1 - np.arctan2(p[:, 1], p[:, 0]))
+    det = np.abs(np.linalg.det(J))
+    dls = np.log2(f1.scale[i1] / (f0.scale[i0] * np.sqrt(np.maximum(det, 1e-300))))
+    n = len(i0)
+    if n < 2:
+        return dth, dls
+    _, nb = cKDTree(f0.xy[i0]).query(f0.xy[i0], min(k + 1, n))
+    nb = nb[:, 1:]
+    ok_t = np.isfinite(dth)
+    c, s = np.where(ok_t, np.cos(dth), 0)[nb].sum(1), np.where(ok_t, np.sin(dth), 0)[nb].sum(1)
+    dth = _wrap(dth - np.arctan2(s, c))
+    dls = dls - np.nanmedian(dls[nb], axis=1)
+    return dth, dls
+
+
+@njit(cache=True)
+def _bilinear(img, x, y):
+    """img at (x, y) in COLMAP pixel coordinates (centres at +0.5); NaN outside."""
+    u, v = x - 0.5, y - 0.5
+    if not (u >= 0 and v >= 0 and u <= img.shape[1] - 1 and v <= img.shape[0] - 1):
+        return np.nan
+    i, j = min(int(v), img.shape[0] - 2), min(int(u), img.shape[1] - 2)
+    a, b = v - i, u - j
+    return ((1 - a) * ((1 - b) * img[i, j] + b * img[i, j + 1])
+            + a * ((1 - b) * img[i + 1, j] + b * img[i + 1, j + 1]))
+
+
+@njit(cache=True)
+def _ncc(p, q, mask):
+    n = 0
+    sp = sq = spp = sqq = spq = 0.0
+    for i in range(len(p)):
+        if mask[i]:
+            n += 1
+            sp += p[i]
+            sq += q[i]
+            spp += p[i] * p[i]
+            sqq += q[i] * q[i]
+            spq += p[i] * q[i]
+    vp, vq = spp - sp * sp / n, sqq - sq * sq / n
+    if not (vp > 1e-6 and vq > 1e-6):
+        return np.nan
+    return (spq - sp * sq / n) / math.sqrt(vp * vq)
+
+
+@njit(parallel=True, cache=True)
+def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, windows=5, min_std=2.0,
+                 half_tol_px=1.0):
+    """For each match: patch of imgA around xa (offsets in [-radius,
+    radius]^2), compared by NCC with imgB sampled at xb + s e + J offset for
+    shifts s in [-reach, reach] (0.5 px steps); True when the profiles over
+    the whole window and its four halves all peak within tol_px of s = 0.
+    A match whose patches at s = 0 do not lie inside both images cannot be
+    checked and passes (shifts that leave the image are skipped)."""
+    side = 2 * radius + 1
+    P = side * side
+    masks = np.zeros((5, P), np.bool_)
+    for i in range(side):
+        for j in range(side):
+            k = i * side + j
+            masks[0, k] = True
+            masks[1, k] = j <= radius
+            masks[2, k] = j >= radius
+            masks[3, k] = i <= radius
+            masks[4, k] = i >= radius
+    steps = 4 * reach + 1
+    ok = np.zeros(len(xa), np.bool_)
+    for m in prange(len(xa)):
+        p = np.empty(P)
+        q = np.empty(P)
+        good = True
+        for i in range(side):
+            for j in range(side):
+                v = _bilinear(imgA, xa[m, 0] + j - radius, xa[m, 1] + i - radius)
+                if not np.isfinite(v):
+                    good = False
+                p[i * side + j] = v
+        if not good:
+            ok[m] = True
+            continue
+        inside = True
+        for i in range(side):
+            for j in range(side):
+                dx, dy = j - radius, i - radius
+                x = xb[m, 0] + J[m, 0, 0] * dx + J[m, 0, 1] * dy
+                y = xb[m, 1] + J[m, 1, 0] * dx + J[m, 1, 1] * dy
+                if not np.isfinite(_bilinear(imgB, x, y)):
+                    inside = False
+        if not inside:
+            ok[m] = True
+            continue
+        # A half with no texture above the noise floor says nothing: skip it.
+        use = np.zeros(5, np.bool_)
+        for w in range(windows):
+            n_ = 0
+            s1 = s2 = 0.0
+            for i in range(P):
+                if masks[w, i]:
+                    n_ += 1
+                    s1 += p[i]
+                    s2 += p[i] * p[i]
+            use[w] = w == 0 or (s2 / n_ - (s1 / n_) ** 2) > min_std * min_std
+        best = np.full(5, -np.inf)
+        arg = np.zeros(5)
+        for si in range(steps):
+            s = -reach + 0.5 * si
+            valid = True
+            for i in range(side):
+                for j in range(side):
+                    dx, dy = j - radius, i - radius
+                    x = xb[m, 0] + s * e[m, 0] + J[m, 0, 0] * dx + J[m, 0, 1] * dy
+                    y = xb[m, 1] + s * e[m, 1] + J[m, 1, 0] * dx + J[m, 1, 1] * dy
+                    v = _bilinear(imgB, x, y)
+                    if not np.isfinite(v):
+                        valid = False
+                    q[i * side + j] = v
+            if not valid:
+                continue
+            for w in range(windows):
+                if not use[w]:
+                    continue
+                c = _ncc(p, q, masks[w])
+                if c > best[w]:
+                    best[w], arg[w] = c, s
+        good = True
+        for w in range(windows):
+            if use[w] and not (best[w] > -np.inf and abs(arg[w]) <= (tol_px if w == 0 else half_tol_px)):
+                good = False
+        ok[m] = good
+    return ok
+
+
+def dense_check(f0, f1, xy0, xy1, J, e0, e1, radius=4, reach=8, tol_px=1.0):
+    """Left-right dense check of `_dense_check`, image 0 -> 1 and back."""
+    g0 = np.ascontiguousarray(f0.gray, dtype=np.float32)
+    g1 = np.ascontiguousarray(f1.gray, dtype=np.float32)
+    Jinv = np.linalg.inv(np.where(np.isfinite(J), J, 0) + 1e-12 * np.eye(2))
+    fwd = _dense_check(g0, g1, np.ascontiguousarray(xy0), np.ascontiguousarray(xy1),
+                       np.ascontiguousarray(e1), np.ascontiguousarray(J), radius, reach, tol_px)
+    bwd = _dense_check(g1, g0, np.ascontiguousarray(xy1), np.ascontiguousarray(xy0),
+                       np.ascontiguousarray(e0), np.ascontiguousarray(Jinv), radius, reach, tol_px)
+    return fwd & bwd
+
+
+def depth_support(xy, depth, k=16, need=4, rel=0.02):
+    """True where at least `need` of the k nearest others (in image 0) have
+    a depth within `rel` of the point's own."""
+    from scipy.spatial import cKDTree
+    n = len(xy)
+    if n <= need:
+        return np.zeros(n, bool)
+    _, nb = cKDTree(xy).query(xy, min(k + 1, n))
+    nb = nb[:, 1:]
+    close = np.abs(depth[nb] - depth[:, None]) <= rel * depth[:, None]
+    return close.sum(1) >= need
+
+
+# --- the matcher ------------------------------------------------------------------------
+
+@dataclass
+class PairMatches:
+    """Matches of an image pair that survived every stage.
+
+    i0, i1 (K,) keypoint indices; points (K, 3) in camera 0's frame;
+    result: the `Triangulation` of the kept matches (camera 1's frame);
+    stages: {stage: matches left after it}; n_candidates (N0,) epipolar
+    candidates per keypoint of image 0; tol radians."""
+    i0: np.ndarray
+    i1: np.ndarray
+    points: np.ndarray
+    result: object
+    stages: dict = field(default_factory=dict)
+    n_candidates: np.ndarray = None
+    tol: float = 0.0
+    discarded: dict = field(default_factory=dict)
+
+
+def match(f0: Features, f1: Features, cam0, cam1, R, t, method="l1", max_error=math.radians(2.0),
+          min_parallax=math.radians(1.5), epipolar_px=2.0, ratio=None, matcher="verified",
+          max_px=1.0) -> PairMatches:
+    """Match two images' features with their known cameras and pose (x1 = R
+    x0 + t) and triangulate; see the module docstring for the stages.
+    ratio: default 0.9 ("verified": a safety net) or 0.7 ("fast")."""
+    from .twoview import Status, triangulate
+    if matcher not in MATCHERS:
+        raise ValueError(f"unknown matcher {matcher!r}; choose from {', '.join(MATCHERS)}")
+    ratio = (0.9 if matcher == "verified" else 0.7) if ratio is None else ratio
+    R, t = np.asarray(R, float), np.asarray(t, float)
+    tol = epipolar_px * 0.5 * (pixel_angle(cam0) + pixel_angle(cam1))
+    r0, r1 = cam_rays(cam0, f0.xy), cam_rays(cam1, f1.xy)
+    i0, i1, n_cand = epipolar_match(r0, r1, f0.desc, f1.desc, R, t, tol, ratio, f0.binary)
+    stages = {"keypoints": [len(f0), len(f1)], "candidates": int((n_cand > 0).sum()),
+              "mutual": len(i0)}
+    # SIFT gives a keypoint one entry per dominant orientation: the same
+    # pixel pair matched twice is one point, counted once.
+    _, first = np.unique(np.round(np.column_stack([f0.xy[i0], f1.xy[i1]]), 2), axis=0, return_index=True)
+    first = np.sort(first)
+    i0, i1 = i0[first], i1[first]
+    stages["distinct"] = len(i0)
+    res = triangulate(r0[i0], r1[i1], R, t, method, max_error=max_error, min_parallax=min_parallax)
+    from .report import discarded
+    disc = discarded(res.status)
+    keep = res.valid
+    X0 = (res.points - t) @ R
+    if matcher == "verified" and len(i0):
+        e0 = np.linalg.norm(project(cam0, X0) - f0.xy[i0], axis=1)
+        e1 = np.linalg.norm(project(cam1, res.points) - f1.xy[i1], axis=1)
+        keep &= (np.fmax(e0, e1) < max_px)
+    stages["triangulated"] = int(keep.sum())
+    if matcher == "verified" and keep.any():
+        k = np.flatnonzero(keep)
+        J, e1, e0 = local_geometry(cam0, cam1, R, t, f0.xy[i0[k]], X0[k])
+        if np.isfinite(f0.angle[i0[k]]).all() and np.isfinite(f1.angle[i1[k]]).all():
+            dth, dls = orientation_scale_residuals(f0, f1, i0[k], i1[k], J)
+            good = (np.abs(dth) < math.radians(20)) & (np.abs(dls) < 0.35)
+        else:
+            good = np.ones(len(k), bool)
+        keep[k[~good]] = False
+        stages["orientation_scale"] = int(keep.sum())
+        k2 = good.nonzero()[0]
+        dense = dense_check(f0, f1, f0.xy[i0[k[k2]]], f1.xy[i1[k[k2]]], J[k2], e0[k2], e1[k2])
+        keep[k[k2[~dense]]] = False
+        stages["dense"] = int(keep.sum())
+        k3 = np.flatnonzero(keep)
+        sup = depth_support(f0.xy[i0[k3]], np.linalg.norm(X0[k3], axis=1))
+        keep[k3[~sup]] = False
+        stages["depth_support"] = int(keep.sum())
+    idx = np.flatnonzero(keep)
+    from .twoview import Triangulation
+    kept = Triangulation(res.points[idx], res.status[idx], res.errors[idx], res.parallax[idx])
+    assert (kept.status == Status.OK).all()
+    return PairMatches(i0[idx], i1[idx], X0[idx], kept, stages, n_cand, tol, disc)

@@ -6,9 +6,56 @@ from pathlib import Path
 import numpy as np
 
 from . import colmap, export, report
-from .cameras import reprojection_errors
+from .cameras import observations, reprojection_errors
 from .tracks import retriangulate, track_errors
 
+
+def image_files(rec, images, image_ids=None):
+    """{image_id: path} of the model's images found under `images` (COLMAP
+    names may hold sub-folders), and the names not found. ModelError when
+    the folder is missing or holds none of them."""
+    images = Path(images)
+    if not images.is_dir():
+        raise colmap.ModelError(f"{images}: no such image folder")
+    ids = sorted(rec.images) if image_ids is None else [int(i) for i in image_ids]
+    found, missing = {}, []
+    for i in ids:
+        name = rec.images[i].name
+        p = images / name
+        (found.__setitem__(i, p) if p.is_file() else missing.append(name))
+    if ids and not found:
+        raise colmap.ModelError(f"{images}: none of the model's {len(ids)} images is there "
+                                f"(looked for {rec.images[ids[0]].name}, ...)")
+    return found, missing
+
+
+def colours_from_images(rec, obs, rows, files, fallback):
+    """Mean colour of each track over its observations `rows` (bool (M,)) in
+    the images `files` ({image_id: path}); a track seen in none of the images
+    that could be read keeps its `fallback` colour. Returns (rgb (T, 3)
+    uint8, names of images that could not be read or have the wrong size)."""
+    from .imageio import read_bgr
+    T = len(obs.ptr) - 1
+    row_track = obs.row_track
+    sums, n = np.zeros((T, 3)), np.zeros(T)
+    unreadable = []
+    for iid, r in colmap.group(obs.image_ids[rows]):
+        r = np.flatnonzero(rows)[r]
+        img = read_bgr(files[iid]) if iid in files else None
+        cam = rec.cameras[rec.images[iid].camera_id]
+        if img is None or img.shape[:2] != (cam.height, cam.width):
+            if iid in files:
+                unreadable.append(rec.images[iid].name)
+            continue
+        uv = np.clip(np.floor(obs.xy[r]).astype(np.int64), 0, [cam.width - 1, cam.height - 1])
+        rgb = img[uv[:, 1], uv[:, 0], ::-1].astype(np.float64)
+        for c in range(3):
+            sums[:, c] += np.bincount(row_track[r], rgb[:, c], minlength=T)
+        n += np.bincount(row_track[r], minlength=T)
+    out = fallback.copy()
+    seen = n > 0
+    out[seen] = np.round(sums[seen] / n[seen, None]).astype(np.uint8)
+    return out, unreadable
 
 
 def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_parallax_deg=1.5,
@@ -17,19 +64,21 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     and report.html into `output` (all or nothing). Returns the report dict.
     `progress(stage)` is called as each stage starts."""
     step = progress or (lambda stage: None)
+    t_start = time.perf_counter()
     timing = {}
     t = time.perf_counter()
     step("reading model")
-    export.check_target(output, overwrite)
-    rec = colmap.read_model(model_dir)
-    if images is not None and not Path(images).is_dir():
-        raise colmap.ModelError(f"{images}: no such image folder")
+    inputs = (model_dir, images)
+    export.check_target(output, overwrite, inputs)
+    rec, arrays = colmap.read_model(model_dir, with_arrays=True)
+    files, missing = image_files(rec, images) if images is not None else ({}, [])
     timing["read"] = time.perf_counter() - t
 
     t = time.perf_counter()
     step("triangulating")
     rad = lambda d: None if d is None else math.radians(d)  # noqa: E731
-    res = retriangulate(rec, method, rad(max_error_deg), rad(min_parallax_deg), refine, max_pairs)
+    res = retriangulate(rec, method, rad(max_error_deg), rad(min_parallax_deg), refine, max_pairs,
+                        observations=observations(rec, arrays))
     timing["retriangulate"] = time.perf_counter() - t
     timing.update({f"retriangulate.{k}": v for k, v in res.tracks.timing_s.items()})
     obs, tr = res.observations, res.tracks
@@ -50,23 +99,26 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     t = time.perf_counter()
     step("writing outputs")
     kept = np.flatnonzero(tr.kept)
-    colors = obs.rgb.copy()
-    tracks = [list(zip(obs.image_ids[obs.ptr[k]:obs.ptr[k + 1]][tr.inlier[obs.ptr[k]:obs.ptr[k + 1]]],
-                       obs.point2D_idx[obs.ptr[k]:obs.ptr[k + 1]][tr.inlier[obs.ptr[k]:obs.ptr[k + 1]]]))
-              for k in kept]
-    out_rec = colmap.with_points(rec, obs.point_ids[kept], tr.points[kept], colors[kept], tracks,
-                                 rep_mean[kept])
+    colors, unreadable = obs.rgb, []
     if images is not None:
-        out_rec.extract_colors_for_all_images(str(images))
-        colors[kept] = np.array([out_rec.points3D[int(p)].color for p in obs.point_ids[kept]])
+        colors, unreadable = colours_from_images(rec, obs, tr.inlier, files, obs.rgb)
+    out_rec = colmap.with_points(rec, obs.point_ids[kept], tr.points[kept], colors[kept],
+                                 colmap.inlier_tracks(obs, tr.inlier, kept), rep_mean[kept])
+    options = {"model": str(model_dir), "method": method, "max_error_deg": max_error_deg,
+               "min_parallax_deg": min_parallax_deg, "max_pairs": max_pairs, "refine": refine,
+               "images": None if images is None else str(images)}
     rep = {
         "method": method,
-        "options": {"max_error_deg": max_error_deg, "min_parallax_deg": min_parallax_deg,
-                    "max_pairs": max_pairs, "refine": refine, "model": str(model_dir),
-                    "images": None if images is None else str(images)},
+        "run": report.run_info(options),
+        "options": options,
+        "model": {"images": int(rec.num_images()), "cameras": int(rec.num_cameras()),
+                  "camera_models": sorted({c.model_name for c in rec.cameras.values()})},
         "counts": {"tracks": int(len(tr.kept)), "kept": int(len(kept)),
                    "discarded": report.discarded(tr.reasons),
                    "observations": int(len(obs.xy)), "inlier_observations": int(tr.inlier.sum())},
+        "images": None if images is None else {
+            "found": len(files), "missing": len(missing), "unreadable": len(unreadable),
+            "missing_names": (missing + unreadable)[:50]},
         "input": {"angular_error_deg": report.stats(np.degrees(ang_in)),
                   "reprojection_error_px": report.stats(rep_in)},
         "ours": {"angular_error_deg": report.stats(np.degrees(tr.errors[tr.inlier])),
@@ -74,35 +126,94 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
         "ours_all_observations_of_kept_tracks": {
             "angular_error_deg": report.stats(np.degrees(tr.errors[kept_rows])),
             "reprojection_error_px": report.stats(rep_ours[kept_rows])},
+        "moved": report.stats(np.linalg.norm(tr.points[kept] - original[kept], axis=1)),
         "timing_s": timing,
     }
-    with export.atomic_dir(output, overwrite) as tmp:
+    with export.atomic_dir(output, overwrite, inputs) as tmp:
         export.write_ply(tmp / "points.ply", tr.points[kept], colors[kept],
                          error=np.degrees(res.mean_error), parallax=np.degrees(res.parallax),
-                         n_inliers=res.n_inliers, point3D_id=res.point_ids)
+                         n_inliers=res.n_inliers, **export.split_id(res.point_ids))
         (tmp / "sparse").mkdir()
         out_rec.write_binary(str(tmp / "sparse"))
         timing["write"] = time.perf_counter() - t
+        t = time.perf_counter()
+        _html(tmp / "report.html", rep, rec, ang_in, rep_in, tr, rep_ours, obs, n_in, rep_mean)
+        timing["report"] = time.perf_counter() - t
+        timing["total"] = time.perf_counter() - t_start
         report.write_json(tmp / "report.json", rep)
-        _html(tmp / "report.html", rep, ang_in, rep_in, tr, rep_ours, obs, n_in)
     return rep
 
 
-def _html(path, rep, ang_in, rep_in, tr, rep_ours, obs, n_in):
+def per_image_rows(rec, obs, inlier, rep_err, ang_err):
+    """Rows of the per-image table: name, observations, kept, dropped, mean
+    reprojection (px) and angular (deg) error of the kept ones; worst first."""
+    rows = []
+    for iid, r in colmap.group(obs.image_ids):
+        k = inlier[r]
+        e = rep_err[r][k]
+        a = ang_err[r][k]
+        rows.append((rec.images[iid].name, len(r), int(k.sum()), int(len(r) - k.sum()),
+                     float(np.nanmean(e)) if e.size else float("nan"),
+                     float(np.degrees(np.nanmean(a))) if a.size else float("nan")))
+    rows.sort(key=lambda x: -x[4] if np.isfinite(x[4]) else 0)
+    return [(n, o, k, d, f"{e:.3f}", f"{a:.4f}") for n, o, k, d, e, a in rows]
+
+
+def cloud_views(X, value, label):
+    """Top and side views of a point cloud along its principal axes."""
+    X = np.asarray(X, float)
+    ok = np.isfinite(X).all(1)
+    if ok.sum() < 3:
+        return []
+    c = np.median(X[ok], 0)
+    _, _, Vt = np.linalg.svd(X[ok][:5000] - c, full_matrices=False)
+    P = (X - c) @ Vt.T
+    return [report.scatter_svg(P[:, 0], P[:, 1], "Cloud, top view (principal axes 1-2)", "axis 1",
+                               "axis 2", value, label, equal=True),
+            report.scatter_svg(P[:, 0], P[:, 2], "Cloud, side view (principal axes 1-3)", "axis 1",
+                               "axis 3", value, label, equal=True)]
+
+
+def _html(path, rep, rec, ang_in, rep_in, tr, rep_ours, obs, n_in, rep_mean):
     c = rep["counts"]
+    kept = tr.kept
     summary = [("method", rep["method"]), ("model", rep["options"]["model"]),
+               ("images / cameras", f"{rep['model']['images']} / {rep['model']['cameras']} "
+                                    f"({', '.join(rep['model']['camera_models'])})"),
                ("tracks", c["tracks"]), ("kept", f"{c['kept']} ({100 * c['kept'] / max(c['tracks'], 1):.1f}%)"),
                ("discarded", ", ".join(f"{k}: {v}" for k, v in c["discarded"].items()) or "none"),
                ("max error / min parallax", f"{rep['options']['max_error_deg']}° / {rep['options']['min_parallax_deg']}°"),
-               ("total time", f"{sum(v for k, v in rep['timing_s'].items() if '.' not in k):.2f} s")]
+               ("total time", f"{rep['timing_s'].get('total', 0):.2f} s")]
+    if rep["images"]:
+        im = rep["images"]
+        summary.append(("colour images", f"{im['found']} found, {im['missing']} missing, "
+                                         f"{im['unreadable']} unreadable (those keep the input colours)"))
     stat_rows = [("input angular error", rep["input"]["angular_error_deg"], "°"),
                  ("ours angular error (inliers)", rep["ours"]["angular_error_deg"], "°"),
                  ("input reprojection error", rep["input"]["reprojection_error_px"], "px"),
-                 ("ours reprojection error (inliers)", rep["ours"]["reprojection_error_px"], "px")]
-    plots = [("Angular error", "degrees", [("input", np.degrees(ang_in)), ("ours (inliers)", np.degrees(tr.errors[tr.inlier]))]),
-             ("Reprojection error", "pixels", [("input", rep_in), ("ours (inliers)", rep_ours[tr.inlier])]),
-             ("Parallax of the winning pair", "degrees", [("ours", np.degrees(tr.parallax[tr.kept]))]),
-             ("Track length", "observations", [("input", obs.track_lengths),
-                                                ("ours (inliers)", n_in[tr.kept])]),
-             ("Discard reasons", None, c["discarded"] or {"none": 0})]
-    report.write_html(path, f"angtri retriangulate — {rep['method']}", summary, stat_rows, plots)
+                 ("ours reprojection error (inliers)", rep["ours"]["reprojection_error_px"], "px"),
+                 ("distance moved from the input point", rep["moved"], "(model units)")]
+    X = tr.points[kept]
+    depth = np.bincount(obs.row_track, np.where(tr.inlier, np.einsum(
+        "ij,ij->i", obs.dirs, np.nan_to_num(tr.points)[obs.row_track] - obs.centres), 0.0),
+        minlength=len(kept)) / np.maximum(n_in, 1)
+    moved = np.linalg.norm(X - obs.xyz[kept], axis=1)
+    figs = cloud_views(X, rep_mean[kept], "mean reprojection error (px)") + [
+        report.hist_svg([("input", np.degrees(ang_in)), ("ours (inliers)", np.degrees(tr.errors[tr.inlier]))],
+                        "Angular error", "degrees"),
+        report.hist_svg([("input", rep_in), ("ours (inliers)", rep_ours[tr.inlier])],
+                        "Reprojection error", "pixels"),
+        report.scatter_svg(np.degrees(tr.parallax[kept]), rep_mean[kept], "Error against parallax",
+                           "parallax of the winning pair (degrees)", "mean reprojection error (px)", logy=True),
+        report.scatter_svg(depth[kept], rep_mean[kept], "Error against depth",
+                           "mean depth along the rays (model units)", "mean reprojection error (px)", logy=True),
+        report.hist_svg([("moved", moved)], "Distance moved from the input point", "model units"),
+        report.hist_svg([("input", obs.track_lengths), ("ours (inliers)", n_in[kept])],
+                        "Track length", "observations", integer=True),
+        report.bars_svg(c["discarded"], "Discarded tracks", "nothing discarded"),
+    ]
+    tables = [("Per image (worst mean reprojection error first)",
+               ("image", "observations", "kept", "dropped", "mean reproj. px", "mean angular °"),
+               per_image_rows(rec, obs, tr.inlier, rep_ours, tr.errors))]
+    report.write_html(path, f"angtri retriangulate — {rep['method']}", summary, stat_rows, figs,
+                      tables, run=rep["run"])

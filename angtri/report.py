@@ -1,12 +1,17 @@
-"""Error statistics, report.json and a self-contained report.html."""
-import base64
+"""Error statistics, report.json and a self-contained report.html.
+
+The page draws its plots as inline SVG made here from pre-binned numbers:
+no plotting library to import, no PNG (so no zlib, see angtri/__init__),
+a fraction of a second for a million observations, and it opens offline.
+"""
 import html
-import io
 import json
+import sys
+import time
 
 import numpy as np
 
-from .triangulate import Status
+from .twoview import Status
 
 # report.json names of discard reasons (Status values; -1: a track too short)
 REASONS = {int(Status.BEHIND): "behind_camera", int(Status.LARGE_ERROR): "large_error",
@@ -30,56 +35,218 @@ def stats(values):
             "p90": float(np.percentile(v, 90)), "max": float(v.max()), "n": int(v.size)}
 
 
+def run_info(options):
+    """The run as a report records it: tool, version, date, command line, options."""
+    from . import __version__
+    return {"tool": "angtri", "version": __version__,
+            "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "command_line": " ".join(sys.argv) if sys.argv and sys.argv[0] else None,
+            "options": options}
+
+
 def write_json(path, report):
     with open(path, "w") as f:
         json.dump(report, f, indent=2)
         f.write("\n")
 
 
-def _png(fig):
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    return base64.b64encode(buf.getvalue()).decode()
+# --- SVG plots --------------------------------------------------------------------
+
+_W, _H, _L, _R, _T, _B = 520, 250, 58, 14, 28, 42   # size and margins (px)
+_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd")
 
 
-def _hist(ax, series, title, xlabel, log=False):
-    finite = [np.asarray(v)[np.isfinite(v)] for _, v in series]
-    hi = max((np.percentile(v, 99.5) for v in finite if v.size), default=1.0) or 1.0
-    bins = np.linspace(0, hi, 60)
-    for (label, _), v in zip(series, finite):
-        ax.hist(np.clip(v, 0, hi), bins=bins, alpha=0.55, label=label)
-    ax.set_title(title)
-    ax.set_xlabel(xlabel)
-    if log:
-        ax.set_yscale("log")
-    if len(series) > 1:
-        ax.legend()
+def _esc(s):
+    return html.escape(str(s))
 
 
-def figures(plots):
-    """plots: list of (title, xlabel, [(label, values), ...]) or
-    (title, None, {category: count}) for a bar chart. Returns base64 PNGs."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    out = []
-    for title, xlabel, data in plots:
-        fig, ax = plt.subplots(figsize=(5.5, 3.2))
-        if isinstance(data, dict):
-            ax.bar(list(data), list(data.values()), color="tab:red")
-            ax.set_title(title)
-            ax.tick_params(axis="x", rotation=20)
-        else:
-            _hist(ax, data, title, xlabel)
-        out.append(_png(fig))
-        plt.close(fig)
-    return out
+def _ticks(lo, hi, n=5):
+    if not hi > lo:
+        hi = lo + 1
+    step = 10 ** np.floor(np.log10((hi - lo) / n))
+    for m in (1, 2, 5, 10):
+        if (hi - lo) / (step * m) <= n:
+            step *= m
+            break
+    return np.arange(np.ceil(lo / step) * step, hi + step / 2, step)
 
+
+def _fmt_tick(v):
+    return f"{v:.4g}"
+
+
+def _frame(title, xlabel, ylabel, xlim, ylim, body, note=None, xticks=None):
+    (x0, x1), (y0, y1) = xlim, ylim
+    pw, ph = _W - _L - _R, _H - _T - _B
+    X = lambda v: _L + (v - x0) / (x1 - x0) * pw  # noqa: E731
+    Y = lambda v: _T + ph - (v - y0) / (y1 - y0) * ph  # noqa: E731
+    out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{_W}" height="{_H}" '
+           f'viewBox="0 0 {_W} {_H}" font-family="sans-serif" font-size="11">',
+           f'<text x="{_W / 2}" y="16" text-anchor="middle" font-size="13" font-weight="bold">{_esc(title)}</text>',
+           f'<rect x="{_L}" y="{_T}" width="{pw}" height="{ph}" fill="none" stroke="#999"/>']
+    for v in (_ticks(x0, x1) if xticks is None else xticks):
+        if x0 <= v <= x1:
+            out.append(f'<line x1="{X(v):.1f}" y1="{_T + ph}" x2="{X(v):.1f}" y2="{_T + ph + 4}" stroke="#666"/>'
+                       f'<text x="{X(v):.1f}" y="{_T + ph + 15}" text-anchor="middle">{_fmt_tick(v)}</text>')
+    for v in _ticks(y0, y1):
+        if y0 <= v <= y1:
+            out.append(f'<line x1="{_L - 4}" y1="{Y(v):.1f}" x2="{_L}" y2="{Y(v):.1f}" stroke="#666"/>'
+                       f'<text x="{_L - 6}" y="{Y(v) + 4:.1f}" text-anchor="end">{_fmt_tick(v)}</text>')
+    out.append(f'<text x="{_L + pw / 2}" y="{_H - 8}" text-anchor="middle">{_esc(xlabel)}</text>')
+    out.append(f'<text transform="translate(13,{_T + ph / 2}) rotate(-90)" text-anchor="middle">{_esc(ylabel)}</text>')
+    out.extend(body(X, Y))
+    if note:
+        out.append(f'<text x="{_L + pw - 4}" y="{_T + ph + 30}" text-anchor="end" fill="#666" '
+                   f'font-size="10">{_esc(note)}</text>')
+    out.append("</svg>")
+    return "".join(out)
+
+
+def _legend(labels, kinds=None):
+    def body(X, Y):
+        out = []
+        for i, lab in enumerate(labels):
+            y = _T + 12 + 14 * i
+            out.append(f'<line x1="{_W - _R - 130}" y1="{y - 4}" x2="{_W - _R - 112}" y2="{y - 4}" '
+                       f'stroke="{_COLOURS[i % 4]}" stroke-width="2"/>'
+                       f'<text x="{_W - _R - 108}" y="{y}">{_esc(lab)}</text>')
+        return out
+    return body
+
+
+def hist_svg(series, title, xlabel, integer=False, clip_percentile=99.5):
+    """Histogram of one or more (label, values) series, drawn as outlines so
+    that overlapping series all stay visible. Values beyond the
+    `clip_percentile` of the data go into the last bin, and the plot says so.
+    `integer`: one bin per whole number (track lengths)."""
+    finite = [(lab, np.asarray(v, dtype=np.float64)[np.isfinite(np.asarray(v, dtype=np.float64))])
+              for lab, v in series]
+    allv = np.concatenate([v for _, v in finite] + [np.empty(0)])
+    if allv.size == 0:
+        return empty_svg(title, "no values")
+    note = None
+    if integer:
+        lo, hi = int(allv.min()), int(allv.max())
+        if hi - lo > 80:
+            hi = int(np.percentile(allv, clip_percentile))
+            note = f"values above {hi} counted at {hi} ({clip_percentile}th percentile)"
+        edges = np.arange(lo - 0.5, hi + 1.5)
+    else:
+        lo = min(0.0, float(allv.min()))
+        hi = float(np.percentile(allv, clip_percentile))
+        if hi < allv.max():
+            note = f"values above {hi:.3g} counted in the last bin ({clip_percentile}th percentile)"
+        if not hi > lo:
+            hi = lo + 1.0
+        edges = np.linspace(lo, hi, 61)
+    counts = [np.histogram(np.clip(v, edges[0], edges[-1]), edges)[0] for _, v in finite]
+    top = max(int(c.max()) for c in counts) or 1
+
+    def body(X, Y):
+        out = []
+        for i, c in enumerate(counts):
+            pts = [(X(edges[0]), Y(0))]
+            for k, n in enumerate(c):
+                pts += [(X(edges[k]), Y(n)), (X(edges[k + 1]), Y(n))]
+            pts.append((X(edges[-1]), Y(0)))
+            d = " ".join(f"{x:.1f},{y:.1f}" for x, y in pts)
+            fill = _COLOURS[i % 4] if len(counts) == 1 else "none"
+            out.append(f'<polyline points="{d}" fill="{fill}" fill-opacity="0.35" '
+                       f'stroke="{_COLOURS[i % 4]}" stroke-width="1.5"/>')
+        if len(counts) > 1:
+            out += _legend([lab for lab, _ in finite])(X, Y)
+        return out
+    xticks = None
+    if integer and edges[-1] - edges[0] <= 20:
+        xticks = np.arange(edges[0] + 0.5, edges[-1])
+    return _frame(title, xlabel, "count", (edges[0], edges[-1]), (0, top * 1.08), body, note, xticks)
+
+
+def bars_svg(counts, title, empty="nothing"):
+    """Bar chart of {category: count}; says so when every count is zero."""
+    counts = {k: int(v) for k, v in counts.items() if v}
+    if not counts:
+        return empty_svg(title, empty)
+    names = list(counts)
+    top = max(counts.values())
+
+    def body(X, Y):
+        out = []
+        w = 0.6
+        for i, k in enumerate(names):
+            x0, x1 = X(i - w / 2), X(i + w / 2)
+            out.append(f'<rect x="{x0:.1f}" y="{Y(counts[k]):.1f}" width="{x1 - x0:.1f}" '
+                       f'height="{Y(0) - Y(counts[k]):.1f}" fill="#d62728"/>'
+                       f'<text x="{X(i):.1f}" y="{Y(counts[k]) - 3:.1f}" text-anchor="middle">{counts[k]}</text>'
+                       f'<text x="{X(i):.1f}" y="{_H - _B + 15}" text-anchor="middle">{_esc(k)}</text>')
+        return out
+    return _frame(title, "", "count", (-0.6, len(names) - 0.4), (0, top * 1.15), body, xticks=[])
+
+
+def empty_svg(title, text):
+    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{_W}" height="{_H}" font-family="sans-serif">'
+            f'<text x="{_W / 2}" y="16" text-anchor="middle" font-size="13" font-weight="bold">{_esc(title)}</text>'
+            f'<text x="{_W / 2}" y="{_H / 2}" text-anchor="middle" font-size="14" fill="#666">{_esc(text)}</text></svg>')
+
+
+def _colour(v, lo, hi):
+    """Blue (low) to red (high), a fixed ramp."""
+    s = np.clip((v - lo) / (hi - lo if hi > lo else 1.0), 0, 1)
+    r = (40 + 215 * s).astype(int)
+    g = (90 + 120 * (1 - np.abs(2 * s - 1))).astype(int)
+    b = (230 - 200 * s).astype(int)
+    return [f"#{a:02x}{c:02x}{d:02x}" for a, c, d in zip(r, g, b)]
+
+
+def scatter_svg(x, y, title, xlabel, ylabel, colour=None, colour_label=None, max_points=3000,
+                logy=False, equal=False):
+    """Scatter of up to `max_points` (a fixed random subsample, said on the
+    plot), optionally coloured by `colour` (clipped at its 2nd/98th
+    percentiles). `equal`: one scale on both axes (map views)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    ok = np.isfinite(x) & np.isfinite(y) & (~logy | (y > 0))
+    c = None if colour is None else np.asarray(colour, float)
+    if c is not None:
+        ok &= np.isfinite(c)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return empty_svg(title, "no values")
+    notes = []
+    if idx.size > max_points:
+        idx = np.sort(np.random.default_rng(0).choice(idx, max_points, replace=False))
+        notes.append(f"{max_points} of {int(ok.sum())} points shown")
+    x, y = x[idx], (np.log10(y[idx]) if logy else y[idx])
+    xl = tuple(np.percentile(x, [0.5, 99.5]))
+    yl = tuple(np.percentile(y, [0.5, 99.5]))
+    if equal:
+        half = max(xl[1] - xl[0], yl[1] - yl[0]) / 2 or 1.0
+        cx, cy = sum(xl) / 2, sum(yl) / 2
+        xl, yl = (cx - half * 1.9, cx + half * 1.9), (cy - half, cy + half)
+    pad = lambda a: (a[0] - 0.03 * (a[1] - a[0] or 1), a[1] + 0.03 * (a[1] - a[0] or 1))  # noqa: E731
+    xl, yl = pad(xl), pad(yl)
+    cols = ["#1f77b4"] * len(x)
+    if c is not None:
+        lo, hi = np.percentile(c[idx], [2, 98])
+        cols = _colour(c[idx], lo, hi)
+        notes.append(f"colour: {colour_label} {lo:.3g} (blue) to {hi:.3g} (red)")
+
+    def body(X, Y):
+        return [f'<circle cx="{X(a):.1f}" cy="{Y(b):.1f}" r="1.6" fill="{k}"/>'
+                for a, b, k in zip(x, y, cols) if xl[0] <= a <= xl[1] and yl[0] <= b <= yl[1]]
+    return _frame(title, xlabel, ("log10 " if logy else "") + ylabel, xl, yl, body, "; ".join(notes))
+
+
+# --- the page ------------------------------------------------------------------------
 
 def _table(rows):
-    cells = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>"
-                    for k, v in rows)
+    cells = "".join(f"<tr><th>{_esc(k)}</th><td>{_esc(v)}</td></tr>" for k, v in rows)
     return f"<table>{cells}</table>"
+
+
+def _grid(header, rows):
+    head = "".join(f"<th>{_esc(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{_esc(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table class='grid'><tr>{head}</tr>{body}</table>"
 
 
 def _fmt(s, unit):
@@ -88,15 +255,26 @@ def _fmt(s, unit):
     return f"mean {s['mean']:.3g} · median {s['median']:.3g} · p90 {s['p90']:.3g} · max {s['max']:.3g} {unit}"
 
 
-def write_html(path, title, summary_rows, stat_rows, plots, extra_images=()):
-    """One self-contained page: summary table, statistics, embedded plots."""
-    imgs = "".join(f'<img src="data:image/png;base64,{b}">' for b in list(extra_images) + figures(plots))
+def run_rows(run):
+    opts = ", ".join(f"{k}={v}" for k, v in run["options"].items())
+    return [("tool", f"angtri {run['version']}"), ("date", run["date"]),
+            ("command line", run["command_line"] or "(Python API)"), ("options", opts)]
+
+
+def write_html(path, title, summary_rows, stat_rows, figures, tables=(), extra_images=(), run=None):
+    """One self-contained page: run, summary, statistics, SVG figures, tables
+    (heading, header, rows) and JPEG images (base64)."""
+    imgs = "".join(f'<img src="data:image/jpeg;base64,{b}" alt="{_esc(alt)}">' for alt, b in extra_images)
     stat_table = _table([(k, _fmt(s, u)) for k, s, u in stat_rows])
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+    run_html = f"<h2>Run</h2>{_table(run_rows(run))}" if run else ""
+    tables_html = "".join(f"<h2>{_esc(h)}</h2>{_grid(head, rows)}" for h, head, rows in tables)
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{_esc(title)}</title>
 <style>body{{font-family:sans-serif;margin:2em;max-width:1200px}}table{{border-collapse:collapse;margin:1em 0}}
 th,td{{border:1px solid #ccc;padding:4px 10px;text-align:left}}th{{background:#f4f4f4}}
+table.grid td{{text-align:right}}svg{{margin:6px;border:1px solid #eee;background:#fff}}
 img{{margin:6px;border:1px solid #eee;max-width:100%}}</style></head><body>
-<h1>{html.escape(title)}</h1><h2>Summary</h2>{_table(summary_rows)}<h2>Errors</h2>{stat_table}
-<h2>Plots</h2><div>{imgs}</div></body></html>"""
+<h1>{_esc(title)}</h1>{run_html}<h2>Summary</h2>{_table(summary_rows)}<h2>Errors</h2>{stat_table}
+{('<h2>Images</h2><div>' + imgs + '</div>') if imgs else ''}
+<h2>Plots</h2><div>{''.join(figures)}</div>{tables_html}</body></html>"""
     with open(path, "w") as f:
         f.write(page)

@@ -11,7 +11,7 @@ import numpy as np
 from numba import njit, prange
 
 from .cameras import Observations, angular_metric
-from .triangulate import Status, triangulate
+from .twoview import Status, triangulate
 
 _NJ = dict(cache=True, error_model="numpy")
 

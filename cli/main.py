@@ -1,33 +1,51 @@
-"""angtri command line: argument parsing, progress and error messages only."""
+"""angtri command line: argument parsing, progress and error messages only.
+
+Exit codes: 0 success, 1 failure (bad input, I/O), 2 usage error (argparse),
+130 interrupted (SIGINT), 143 terminated (SIGTERM). Every failure is one line
+on stderr and leaves no output behind.
+"""
 import argparse
+import signal
 import sys
 
 from .. import __version__
 
+EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 1, 2, 130, 143
+
+
+def _number(s):
+    try:
+        return float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a number") from None
+
 
 def _positive_deg(s):
-    v = float(s)
+    v = _number(s)
     if not (0 <= v <= 180):
         raise argparse.ArgumentTypeError("must be between 0 and 180 degrees")
     return v
 
 
 def _positive_int(s):
-    v = int(s)
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a whole number") from None
     if v < 1:
         raise argparse.ArgumentTypeError("must be at least 1")
     return v
 
 
 def _positive_float(s):
-    v = float(s)
+    v = _number(s)
     if not (v > 0 and v < float("inf")):
         raise argparse.ArgumentTypeError("must be a positive number")
     return v
 
 
 def _ratio(s):
-    v = float(s)
+    v = _number(s)
     if not (0 < v <= 1):
         raise argparse.ArgumentTypeError("must be in (0, 1]")
     return v
@@ -86,13 +104,23 @@ def build_parser():
     _method_options(q, "a ray", "")
     q.add_argument("--features", choices=("sift", "orb", "akaze", "brisk"), default="sift",
                    help="OpenCV detector and descriptor (default: sift)")
-    q.add_argument("--max-features", type=_positive_int, default=8192, metavar="N",
-                   help="keypoints per image, strongest first (default: 8192, as COLMAP)")
+    q.add_argument("--matcher", choices=("verified", "fast"), default="verified",
+                   help="verified (default): mutual epipolar matches, then kept only if they "
+                   "triangulate within 1 px, agree in orientation and scale with their neighbours "
+                   "through the local plane, pass a dense left-right NCC check along the epipolar "
+                   "line, and have depth support; fast: mutual ratio-tested epipolar matches only "
+                   "(angtri 0.1)")
+    q.add_argument("--max-features", type=_positive_int, default=None, metavar="N",
+                   help="keypoints per image, strongest first (default: 32768 for SIFT, 8192 "
+                   "otherwise). SIFT runs on the image upsampled x2 when its longer side is under "
+                   "1600 px (small sharp images gain repeatable fine-scale keypoints)")
     q.add_argument("--epipolar-px", type=_positive_float, default=2.0, metavar="PX",
                    help="matching tolerance: how far (in pixels at the image centre) a ray may "
                    "be moved to meet the other's epipolar plane (default: 2)")
-    q.add_argument("--ratio", type=_ratio, default=0.7, metavar="R",
-                   help="Lowe's ratio test against the second-best epipolar candidate (default: 0.7, stricter than Lowe's image-wide 0.8 because fewer keypoints compete)")
+    q.add_argument("--ratio", type=_ratio, default=None, metavar="R",
+                   help="Lowe's ratio test against the second-best epipolar candidate (default: "
+                   "0.9 with the verified matcher, a safety net; 0.7 with fast, stricter than "
+                   "Lowe's image-wide 0.8 because fewer keypoints compete)")
 
     e = sub.add_parser("evaluate", help="reproduce the paper's evaluation (Tables 2 and 3, Fig. 5)",
                        description="Run the synthetic protocol of Lee & Civera Sec. 9 (3 camera "
@@ -136,8 +164,18 @@ def _summary(rep):
         if a["mean"] is not None:
             lines.append(f"{name} error: angular mean {a['mean']:.4f}° median {a['median']:.4f}°;"
                          f" reprojection mean {r['mean']:.3f} px median {r['median']:.3f} px")
-    lines.append("time: " + ", ".join(f"{k} {v:.2f}s" for k, v in rep["timing_s"].items() if "." not in k))
+    if rep.get("images"):
+        im = rep["images"]
+        if im["missing"] or im["unreadable"]:
+            lines.append(f"colours: {im['missing']} image(s) missing and {im['unreadable']} unreadable "
+                         f"of {im['found'] + im['missing']}; their points keep the model's colours")
+    lines.append(_timing(rep["timing_s"]))
     return "\n".join(lines)
+
+
+def _timing(t):
+    parts = ", ".join(f"{k} {v:.2f}s" for k, v in t.items() if "." not in k and k != "total")
+    return f"time: {parts}" + (f"; total {t['total']:.2f}s" if "total" in t else "")
 
 
 def cmd_retriangulate(a):
@@ -155,24 +193,26 @@ def cmd_retriangulate(a):
 
 def cmd_pair(a):
     from ..pair import run_pair
-    step, close = _progress(a.quiet, 5)
+    step, close = _progress(a.quiet, 4)
     try:
         rep = run_pair(a.image0, a.image1, a.output, a.pose, a.model, a.method, a.features,
                        a.max_error, a.min_parallax, a.epipolar_px, a.ratio, a.max_features,
-                       a.overwrite, step)
+                       a.overwrite, step, a.matcher)
     finally:
         close()
+    for w in rep.get("warnings", []):
+        print(f"angtri: warning: {w}", file=sys.stderr)
     if not a.quiet:
         c = rep["counts"]
         print(f"method {rep['method']}: {c['keypoints']['image0']} / {c['keypoints']['image1']} keypoints, "
-              f"{c['candidate_matches']} matches, kept {c['kept']}"
-              + (" (discarded: " + ", ".join(f"{k} {v}" for k, v in c["discarded"].items()) + ")"
-                 if c["discarded"] else ""))
+              f"{c['candidate_matches']} mutual matches, kept {c['kept']}")
+        print("matches by stage: " + " -> ".join(f"{k} {v}" for k, v in c["stages"].items()
+                                                 if k != "keypoints"))
         a_, r_ = rep["angular_error_deg"], rep["reprojection_error_px"]
         if a_["mean"] is not None:
-            print(f"error: angular mean {a_['mean']:.4f}° median {a_['median']:.4f}°;"
+            print(f"error per point: angular mean {a_['mean']:.4f}° median {a_['median']:.4f}°;"
                   f" reprojection mean {r_['mean']:.3f} px median {r_['median']:.3f} px")
-        print("time: " + ", ".join(f"{k} {v:.2f}s" for k, v in rep["timing_s"].items()))
+        print(_timing(rep["timing_s"]))
         print(f"wrote {a.output}/points.ply, report.json, report.html ({rep['frame']} frame)")
 
 
@@ -198,17 +238,55 @@ def cmd_evaluate(a):
         print(f"wrote {a.output}/evaluation.json, table2.md, table3.md, fig5.png")
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread like KeyboardInterrupt for SIGINT,
+    so that every `finally` and the atomic output folders clean up."""
+
+
+def _on_signal(signum, frame):
+    raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
+
+
+def _own_signals():
+    # pycolmap (glog) installs a native failure handler for SIGTERM that
+    # dumps a stack and can deadlock; ours replaces it after each import.
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+
+
+def _quiet_warnings():
+    """One line per failure: numpy's RuntimeWarnings (a focal of 0, t = 1e300)
+    and other library warnings never reach stderr beside it."""
+    import warnings
+    warnings.simplefilter("ignore")
+
+
+COMMANDS = {"retriangulate": "cmd_retriangulate", "pair": "cmd_pair",
+            "evaluate": "cmd_evaluate", "triangulate": "cmd_triangulate"}
+
+
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    _own_signals()
     try:
-        {"retriangulate": cmd_retriangulate, "pair": cmd_pair, "evaluate": cmd_evaluate}[args.command](args)
+        args = build_parser().parse_args(argv)
+        _quiet_warnings()
+        import pycolmap  # noqa: F401  (angtri loaded zlib first; see angtri/__init__)
+        _own_signals()
+        globals()[COMMANDS[args.command]](args)
     except KeyboardInterrupt:
         print("angtri: interrupted", file=sys.stderr)
-        return 130
-    except (ValueError, OSError, RuntimeError) as e:  # ModelError is a ValueError
+        return EXIT_INTERRUPTED
+    except Terminated:
+        print("angtri: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
+    except SystemExit as e:  # argparse: --help (0) and usage errors (2)
+        return e.code if isinstance(e.code, int) else EXIT_USAGE
+    except (ValueError, OSError, RuntimeError, OverflowError, MemoryError) as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"angtri: error: {msg}", file=sys.stderr)
-        return 2
+        return EXIT_FAILURE
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
     return 0
 
 

@@ -62,7 +62,7 @@ def test_retriangulate_writes_whole_outputs(tmp_path, kind):
     err = [np.linalg.norm(rec.points3D[i].xyz - gt[i]) for i in rec.point3D_ids()]
     assert np.median(err) < 0.1  # points 3-8 units away, 0.5-1 px noise
     html = (out / "report.html").read_text()
-    assert html.count("data:image/png;base64,") >= 5
+    assert html.count("<svg") >= 8 and "Per image" in html
 
 
 def test_summary_without_quiet(tmp_path):
@@ -79,8 +79,13 @@ def test_refuses_non_empty_output_and_overwrites_on_request(tmp_path):
     assert p.returncode != 0 and "overwrite" in p.stderr
     assert (out / "keep.txt").exists()
     p = run("retriangulate", FIXTURES / "pinhole_model", "-o", out, "-q", "--overwrite")
-    assert p.returncode == 0
-    assert not (out / "keep.txt").exists() and (out / "points.ply").exists()
+    assert p.returncode == 1 and "not an angtri output" in p.stderr  # never a user's folder
+    assert (out / "keep.txt").exists()
+    (out / "keep.txt").unlink()
+    assert run("retriangulate", FIXTURES / "pinhole_model", "-o", out, "-q").returncode == 0
+    p = run("retriangulate", FIXTURES / "pinhole_model", "-o", out, "-q", "--overwrite")
+    assert p.returncode == 0, p.stderr
+    assert (out / "points.ply").exists() and (out / ".angtri-output").exists()
 
 
 def _binary_copy(tmp_path):

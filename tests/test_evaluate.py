@@ -136,6 +136,7 @@ def test_evaluate_quick_reproduces_the_paper(tmp_path):
         assert acc[m]["median_rel_3d_error_after_discarding_5pct_lowest_parallax"] <= acc[m]["median_rel_3d_error"]
 
 
+@pytest.mark.realdata
 def test_real_data_problems(realdata):
     sets = ev.merton_problems(realdata / "oxford_merton_college_I")
     assert [n for n, _ in sets] == ["merton_12", "merton_23", "merton_13"]
@@ -150,6 +151,7 @@ def test_real_data_problems(realdata):
         assert np.median(px) < 0.5
 
 
+@pytest.mark.realdata
 def test_fountain_matches_as_problems(realdata):
     [(name, P)] = ev.fountain_problems(realdata / "strecha_fountain-P11")
     assert name == "fountain_0405" and len(P) >= 2000

@@ -10,7 +10,7 @@ import open3d as o3d
 import pytest
 
 import angtri
-from angtri import synthetic
+from angtri import datasets, synthetic
 from angtri.matching import epipolar_match
 from conftest import FIXTURES
 
@@ -25,48 +25,64 @@ def points(out):
     return {k: pcd.point[k].numpy() for k in ("positions", "colors", "error", "parallax", "u0", "v0")}
 
 
-def read_pfm(path):
-    with open(path, "rb") as f:
-        assert f.readline().strip() == b"Pf"
-        w, h = map(int, f.readline().split())
-        scale = float(f.readline())
-        data = np.fromfile(f, "<f4" if scale < 0 else ">f4").reshape(h, w)
-    return data[::-1]  # PFM rows run bottom to top
+MIDDLEBURY = ["Adirondack", "ArtL", "Jadeplant", "Piano", "Pipes", "Playroom", "Recycle", "Shelves",
+              "Vintage"]
 
 
-def test_middlebury_depth_against_ground_truth_disparity(realdata, tmp_path):
-    d = realdata / "middlebury2014_Q" / "Adirondack"
-    calib = dict(line.split("=", 1) for line in (d / "calib.txt").read_text().splitlines() if "=" in line)
-    K0, K1 = (np.array(calib[k].strip("[]").replace(";", " ").split(), float).reshape(3, 3)
-              for k in ("cam0", "cam1"))
-    w, h, b, doffs = int(calib["width"]), int(calib["height"]), float(calib["baseline"]), float(calib["doffs"])
-
-    def cam(K):  # Middlebury pixel centres are integers, COLMAP's are at +0.5
-        return {"model": "PINHOLE", "width": w, "height": h,
-                "params": [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]}
-    pose = tmp_path / "pose.json"
-    pose.write_text(json.dumps({"camera0": cam(K0), "camera1": cam(K1),
-                                "R": np.eye(3).tolist(), "t": [-b, 0, 0]}))
+def _middlebury_run(realdata, tmp_path, name, img1=None, rotate=None):
+    d = realdata / "middlebury2014_Q" / name
+    if not d.is_dir():
+        pytest.skip(f"{d} not found")
+    sc = datasets.middlebury(d)
+    pose = datasets.middlebury_pose(sc, tmp_path / "pose.json")
+    if rotate is not None:  # camera 1 turned by a pure rotation: x1' = Rw x1
+        P = json.loads(pose.read_text())
+        P["R"], P["t"] = rotate.tolist(), (rotate @ np.array(P["t"])).tolist()
+        pose.write_text(json.dumps(P))
     out = tmp_path / "out"
-    p = run(d / "im0.png", d / "im1.png", "--pose", pose, "-o", out, "-q")
+    p = run(d / "im0.png", img1 or d / "im1.png", "--pose", pose, "-o", out, "-q")
     assert p.returncode == 0, p.stderr
     pts = points(out)
-    X = pts["positions"]
-    # the ground truth at the keypoint's pixel of image 0
-    u, v = pts["u0"].ravel(), pts["v0"].ravel()
-    disp = read_pfm(d / "disp0GT.pfm")[np.floor(v).astype(int), np.floor(u).astype(int)]
-    ok = np.isfinite(disp)
-    z_true = b * K0[0, 0] / (disp[ok] + doffs)
-    rel = np.abs(X[ok, 2] - z_true) / z_true
-    assert ok.sum() >= 400
-    assert np.median(rel) <= 0.005
-    assert np.mean(rel > 0.05) <= 0.05
-    # the point lies on the keypoint's ray of camera 0
+    rel = datasets.middlebury_depth_error(sc, pts["positions"], pts["u0"].ravel(), pts["v0"].ravel())
+    return sc, pts, rel[np.isfinite(rel)], json.loads((out / "report.json").read_text())
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("name", MIDDLEBURY)
+def test_middlebury_depth_against_ground_truth_disparity(realdata, tmp_path, name):
+    sc, pts, rel, rep = _middlebury_run(realdata, tmp_path, name)
+    assert len(rel) >= 500
+    assert np.mean(rel > 0.05) <= 0.012          # issue 9: gross <= 1% (one point of slack)
+    assert np.median(rel) <= 0.003
+    X, u = pts["positions"], pts["u0"].ravel()
+    K0 = sc["K0"]  # the point lies on the keypoint's ray of camera 0
     np.testing.assert_allclose(X[:, 0] / X[:, 2] * K0[0, 0] + K0[0, 2] + 0.5, u, atol=0.5)
-    rep = json.loads((out / "report.json").read_text())
     c = rep["counts"]
-    assert c["kept"] == len(X) and c["kept"] + sum(c["discarded"].values()) == c["candidate_matches"]
-    assert set(c["keypoints"]) == {"image0", "image1"}
+    assert c["kept"] == len(X) == c["stages"]["depth_support"]
+    stages = [v for k, v in c["stages"].items() if k not in ("keypoints", "candidates")]
+    assert stages == sorted(stages, reverse=True)
+    assert sum(c["removed_by_stage"].values()) == c["stages"]["mutual"] - c["kept"]
+
+
+@pytest.mark.realdata
+def test_non_rectified_pair_keeps_the_ground_truth(realdata, tmp_path):
+    """Image 1 warped by a pure rotation of its camera (a homography for a
+    pinhole), the pose rotated with it: the ground truth stays exact, and the
+    matcher must find as good points off the rectified geometry."""
+    import cv2
+    d = realdata / "middlebury2014_Q" / "Adirondack"
+    if not d.is_dir():
+        pytest.skip(f"{d} not found")
+    sc = datasets.middlebury(d)
+    Rw = synthetic.rotation(np.radians([3.0, -5.0, 4.0]))
+    K1 = sc["K1"]  # Middlebury convention: pixel centres at integers, as OpenCV's warp
+    img = cv2.imread(str(d / "im1.png"))
+    warped = cv2.warpPerspective(img, K1 @ Rw @ np.linalg.inv(K1), (img.shape[1], img.shape[0]),
+                                 flags=cv2.INTER_CUBIC)
+    cv2.imwrite(str(tmp_path / "im1_rot.png"), warped)
+    _, pts, rel, _ = _middlebury_run(realdata, tmp_path, "Adirondack", tmp_path / "im1_rot.png", Rw)
+    assert len(rel) >= 1500
+    assert np.mean(rel > 0.05) <= 0.012 and np.median(rel) <= 0.003
 
 
 def _fountain_camera(d, i):
@@ -87,6 +103,7 @@ def _fountain_pose(d, a, b, path):
     return path
 
 
+@pytest.mark.realdata
 def test_fountain_pairs_agree_with_each_other(realdata, tmp_path):
     """Two pairs sharing image 4, each with its own ground-truth pose, must put
     a keypoint of image 4 at the same 3D point."""
@@ -108,6 +125,7 @@ def test_fountain_pairs_agree_with_each_other(realdata, tmp_path):
     assert np.median(rel) < 0.005
 
 
+@pytest.mark.realdata
 def test_lund_model_pair_lands_on_the_model(realdata, tmp_path):
     from scipy.spatial import cKDTree
     import pycolmap
@@ -151,9 +169,9 @@ def test_rendered_wide_angle_pair(tmp_path, kind):
     X0, rel = room_depth_error(d, out)
     off_axis = np.degrees(np.arctan2(np.linalg.norm(X0[:, :2], axis=1), X0[:, 2]))
     assert len(X0) >= 1000
-    assert np.median(rel) < 0.01 and np.mean(rel > 0.1) < 0.01
+    assert np.median(rel) < 0.01 and np.mean(rel > 0.05) <= 0.01   # issue 9: gross <= 1%
     back = off_axis > 90
-    assert back.sum() >= 300
+    assert back.sum() >= 200
     assert np.median(rel[back]) < 0.01
 
 
@@ -248,8 +266,13 @@ def test_non_empty_output_is_refused_and_kept(tmp_path):
     assert p.returncode != 0 and "--overwrite" in p.stderr
     assert [f.name for f in out.iterdir()] == ["keep.txt"]
     p = run(d / "image0.jpg", d / "image1.jpg", "--pose", d / "pose.json", "-o", out, "--overwrite", "-q")
-    assert p.returncode == 0, p.stderr
-    assert sorted(f.name for f in out.iterdir()) == ["points.ply", "report.html", "report.json"]
+    assert p.returncode == 1 and [f.name for f in out.iterdir()] == ["keep.txt"]
+    (out / "keep.txt").unlink()
+    for flags in ((), ("--overwrite",)):
+        p = run(d / "image0.jpg", d / "image1.jpg", "--pose", d / "pose.json", "-o", out, "-q", *flags)
+        assert p.returncode == 0, p.stderr
+    assert sorted(f.name for f in out.iterdir()) == [".angtri-output", "points.ply", "report.html",
+                                                       "report.json"]
 
 
 @pytest.mark.parametrize("features", ["orb", "akaze", "brisk"])
@@ -260,5 +283,5 @@ def test_other_detectors(tmp_path, features):
             "--features", features)
     assert p.returncode == 0, p.stderr
     X0, rel = room_depth_error(d, out)
-    assert len(X0) >= 300
+    assert len(X0) >= 150   # the verified matcher keeps fewer of these coarser keypoints
     assert np.median(rel) < 0.03

@@ -30,6 +30,7 @@ def colmap_baseline(rec, obs):
     return X
 
 
+@pytest.mark.realdata
 def test_lund_door_matches_or_beats_colmap(realdata):
     rec = pycolmap.Reconstruction()
     rec.read_text(str(realdata / "lund_door_colmap" / "colmap_ground_truth"))

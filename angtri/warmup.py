@@ -1,0 +1,31 @@
+"""Compile and cache angtri's numba kernels (`make install` runs it), so that
+a user's first command does not sit still for tens of seconds compiling:
+`python -m angtri.warmup`."""
+import tempfile
+from pathlib import Path
+
+FIXTURES = Path(__file__).resolve().parents[1] / "data_fixtures"
+
+
+def main():
+    import numpy as np
+    import angtri
+    from angtri.matching import epipolar_match
+    rng = np.random.default_rng(0)
+    f = rng.normal(size=(64, 3)) + [0, 0, 4]
+    for m in angtri.METHODS:
+        angtri.triangulate(f, f + [0.1, 0, 0], np.eye(3), [0.1, 0, 0], m, max_error=0.1, min_parallax=0.01)
+    d = rng.integers(0, 255, (64, 128)).astype(np.uint8)
+    epipolar_match(f, f, d, d, np.eye(3), [1.0, 0, 0], 0.01)
+    if (FIXTURES / "pinhole_model").is_dir():  # a source checkout: the pipelines too
+        from angtri.pair import run_pair
+        from angtri.pipeline import run_retriangulate
+        with tempfile.TemporaryDirectory() as tmp:
+            run_retriangulate(FIXTURES / "pinhole_model", Path(tmp) / "r")
+            p = FIXTURES / "pair_fisheye"
+            run_pair(p / "image0.jpg", p / "image1.jpg", Path(tmp) / "p", pose=p / "pose.json")
+    print("angtri: kernels compiled and cached")
+
+
+if __name__ == "__main__":
+    main()

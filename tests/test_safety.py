@@ -1,0 +1,348 @@
+"""Nothing of a user's is ever deleted; signals, damaged models and odd
+inputs end with one line, the documented exit code and nothing written."""
+import json
+import os
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pycolmap
+import pytest
+
+from conftest import FIXTURES
+
+PY = sys.executable
+
+
+def run(*args, timeout=120, **kw):
+    return subprocess.run([PY, "-m", "angtri", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, **kw)
+
+
+def one_error_line(p, code=1):
+    assert p.returncode == code, (p.returncode, p.stderr)
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("angtri: error:"), p.stderr
+    return lines[0]
+
+
+def workspace(tmp_path):
+    """A COLMAP-style workspace: ws/sparse/0 (binary) and ws/images."""
+    ws = tmp_path / "ws"
+    (ws / "sparse" / "0").mkdir(parents=True)
+    (ws / "images").mkdir()
+    pycolmap.Reconstruction(str(FIXTURES / "pinhole_model")).write_binary(str(ws / "sparse" / "0"))
+    (ws / "images" / "keep.jpg").write_bytes(b"user data")
+    return ws
+
+
+def snapshot(folder):
+    return sorted((str(p.relative_to(folder)), p.read_bytes() if p.is_file() else None)
+                  for p in folder.rglob("*"))
+
+
+@pytest.mark.parametrize("target", ["ws", "ws/sparse/0", "ws/sparse", "ws/images", "ws/sparse/0/out"])
+def test_overwrite_never_touches_an_input(tmp_path, target):
+    ws = workspace(tmp_path)
+    before = snapshot(ws)
+    p = run("retriangulate", ws / "sparse" / "0", "-o", tmp_path / target, "--overwrite",
+            "--images", ws / "images", "-q")
+    line = one_error_line(p)
+    assert "input" in line
+    assert snapshot(ws) == before
+
+
+def test_overwrite_refuses_a_foreign_folder_and_keeps_it(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    p = run("retriangulate", FIXTURES / "pinhole_model", "-o", out, "--overwrite", "-q")
+    assert "not an angtri output" in one_error_line(p)
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_overwrite_replaces_its_own_output_but_not_a_file_added_to_it(tmp_path):
+    out = tmp_path / "out"
+    assert run("retriangulate", FIXTURES / "pinhole_model", "-o", out, "-q").returncode == 0
+    assert (out / ".angtri-output").is_file()
+    p = run("retriangulate", FIXTURES / "pinhole_model", "-o", out, "--overwrite", "-q", "--method", "l2")
+    assert p.returncode == 0, p.stderr
+    assert json.loads((out / "report.json").read_text())["method"] == "l2"
+    (out / "mine.txt").write_text("added by the user")
+    p = run("retriangulate", FIXTURES / "pinhole_model", "-o", out, "--overwrite", "-q")
+    assert "mine.txt" in one_error_line(p)
+    assert (out / "mine.txt").read_text() == "added by the user"
+    assert not [e for e in tmp_path.iterdir() if e.name.startswith(".")]
+
+
+def test_symlinked_output_is_written_through_the_link(tmp_path):
+    real = tmp_path / "real"
+    link = tmp_path / "link"
+    link.symlink_to(real, target_is_directory=True)
+    assert run("retriangulate", FIXTURES / "pinhole_model", "-o", link, "-q").returncode == 0
+    p = run("retriangulate", FIXTURES / "pinhole_model", "-o", link, "-q", "--overwrite")
+    assert p.returncode == 0, p.stderr
+    assert link.is_symlink() and (real / "points.ply").is_file()
+    assert sorted(e.name for e in tmp_path.iterdir()) == ["link", "real"]
+
+
+def test_output_folder_follows_the_umask(tmp_path):
+    out = tmp_path / "out"
+    p = subprocess.run(["sh", "-c", f"umask 022 && {PY} -m angtri retriangulate "
+                        f"{FIXTURES / 'pinhole_model'} -o {out} -q"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert (out.stat().st_mode & 0o777) == 0o755
+
+
+def test_images_missing_keep_the_model_colours(tmp_path):
+    model = FIXTURES / "pinhole_model"
+    rec = pycolmap.Reconstruction(str(model))
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    p = run("retriangulate", model, "-o", tmp_path / "o1", "--images", empty, "-q")
+    assert "none of the model's" in one_error_line(p)
+    assert not (tmp_path / "o1").exists()
+    # one image of six present, painted pure green
+    import cv2
+    part = tmp_path / "part"
+    part.mkdir()
+    im = next(iter(rec.images.values()))
+    cam = rec.cameras[im.camera_id]
+    green = np.zeros((cam.height, cam.width, 3), np.uint8)
+    green[..., 1] = 255
+    cv2.imwrite(str(part / im.name), green)
+    out = tmp_path / "o2"
+    p = run("retriangulate", model, "-o", out, "--images", part)
+    assert p.returncode == 0, p.stderr
+    assert "5 image(s) missing" in p.stdout
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["images"]["found"] == 1 and rep["images"]["missing"] == 5
+    out_rec = pycolmap.Reconstruction(str(out / "sparse"))
+    seen = {int(p_) for p_, pt in out_rec.points3D.items()
+            if any(e.image_id == im.image_id for e in pt.track.elements)}
+    for pid, pt in out_rec.points3D.items():
+        if pid in seen:
+            assert tuple(pt.color) == (0, 255, 0)
+        else:
+            assert tuple(pt.color) == tuple(rec.points3D[pid].color)
+
+
+def _started(proc, marker, timeout=60):
+    t = time.time()
+    while time.time() - t < timeout:
+        if marker.exists():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.mark.parametrize("sig, code, word", [(signal.SIGTERM, 143, "terminated"),
+                                             (signal.SIGINT, 130, "interrupted")])
+def test_signal_mid_run_leaves_nothing(tmp_path, sig, code, word):
+    """A real signal while the command works: one line, the exit code, no
+    output and no hidden temporary folder."""
+    out = tmp_path / "out"
+    # a slow stand-in for a long run: the evaluate protocol (seconds of work)
+    proc = subprocess.Popen([PY, "-m", "angtri", "evaluate", "--quick", "-o", str(out), "-q",
+                             "--realdata", str(tmp_path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, err
+    assert err.strip().splitlines() == [f"angtri: {word}"]
+    assert sorted(e.name for e in tmp_path.iterdir()) == []
+
+
+def test_signal_during_start_up(tmp_path):
+    for delay in (0.05, 0.2, 0.5):
+        proc = subprocess.Popen([PY, "-m", "angtri", "retriangulate", str(FIXTURES / "pinhole_model"),
+                                 "-o", str(tmp_path / "o"), "-q"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        assert "Traceback" not in err and len(err.strip().splitlines()) <= 1, err
+        assert not (tmp_path / "o").exists() or proc.returncode == 0
+
+
+@pytest.mark.parametrize("first", ["pycolmap", "angtri"])
+def test_either_import_order_writes_a_report(tmp_path, first):
+    code = (f"import {first}\nimport {'angtri' if first == 'pycolmap' else 'pycolmap'}\n"
+            "from angtri.pipeline import run_retriangulate\n"
+            f"run_retriangulate({str(FIXTURES / 'pinhole_model')!r}, {str(tmp_path / 'o')!r})\n"
+            "print('ok')\n")
+    p = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and "ok" in p.stdout, p.stderr[-500:]
+    assert (tmp_path / "o" / "report.html").is_file()
+
+
+# --- damaged and odd models -----------------------------------------------------
+
+def _bin_model(tmp_path, name="m"):
+    d = tmp_path / name
+    d.mkdir()
+    pycolmap.Reconstruction(str(FIXTURES / "pinhole_model")).write_binary(str(d))
+    return d
+
+
+def _text_model(tmp_path, name="t"):
+    d = tmp_path / name
+    shutil.copytree(FIXTURES / "pinhole_model", d)
+    return d
+
+
+def _edit_line(path, index, fn):
+    lines = path.read_text().splitlines()
+    data = [i for i, ln in enumerate(lines) if ln.strip() and not ln.startswith("#")]
+    lines[data[index]] = fn(lines[data[index]])
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _camera_field(k, value):
+    def fn(ln):
+        t = ln.split()
+        t[k] = value
+        return " ".join(t)
+    return fn
+
+
+def bad_models(tmp_path):
+    cases = {}
+    for cut in (1, 7, 40, 100):
+        for f in ("cameras.bin", "images.bin", "points3D.bin", "frames.bin", "rigs.bin"):
+            d = _bin_model(tmp_path, f"cut{cut}-{f}")
+            data = (d / f).read_bytes()
+            if cut < len(data):
+                (d / f).write_bytes(data[:-cut])
+                cases[f"{f} short by {cut}"] = d
+    d = _bin_model(tmp_path, "huge")
+    data = bytearray((d / "points3D.bin").read_bytes())
+    data[:8] = struct.pack("<Q", 2**62)
+    (d / "points3D.bin").write_bytes(bytes(data))
+    cases["huge point count"] = d
+    d = _bin_model(tmp_path, "tracklen")
+    data = bytearray((d / "points3D.bin").read_bytes())
+    data[8 + 43:8 + 51] = struct.pack("<Q", 2**40)
+    (d / "points3D.bin").write_bytes(bytes(data))
+    cases["huge track length"] = d
+    for label, k, value in (("f NaN", 4, "nan"), ("f inf", 4, "inf"), ("f zero", 4, "0"),
+                            ("f negative", 4, "-500"), ("width zero", 2, "0"),
+                            ("width negative", 2, "-640"), ("principal point NaN", 6, "nan")):
+        d = _text_model(tmp_path, label.replace(" ", "_"))
+        _edit_line(d / "cameras.txt", 0, _camera_field(k, value))
+        cases[f"camera {label}"] = d
+    for label, k, value in (("pose NaN", 5, "nan"), ("pose inf", 1, "inf")):
+        d = _text_model(tmp_path, label.replace(" ", "_"))
+        _edit_line(d / "images.txt", 0, _camera_field(k, value))
+        cases[label] = d
+    d = _text_model(tmp_path, "zero_quaternion")
+    _edit_line(d / "images.txt", 0, lambda ln: " ".join(["1", "0", "0", "0", "0"] + ln.split()[5:]))
+    cases["zero quaternion"] = d
+    d = _text_model(tmp_path, "bad_track")
+    _edit_line(d / "points3D.txt", 0, lambda ln: ln + " 1 99999")
+    cases["track names a missing point2D"] = d
+    d = _text_model(tmp_path, "unknown_image")
+    _edit_line(d / "points3D.txt", 0, lambda ln: ln + " 77 0")
+    cases["track names a missing image"] = d
+    return cases
+
+
+def test_bad_models_fail_cleanly(tmp_path):
+    for name, model in bad_models(tmp_path).items():
+        out = tmp_path / "out"
+        p = run("retriangulate", model, "-o", out, "-q", timeout=60)
+        assert p.returncode == 1, (name, p.stderr)
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("angtri: error:"), (name, p.stderr)
+        assert not out.exists(), name
+
+
+def test_sparse_folder_suggests_its_model(tmp_path):
+    ws = workspace(tmp_path)
+    p = run("retriangulate", ws / "sparse", "-o", tmp_path / "o", "-q")
+    assert "sparse/0" in one_error_line(p)
+
+
+def test_large_point_ids_carry_end_to_end(tmp_path):
+    """Point ids 2^31 and 2^32 + 7 (int32 in the PLY refused them): read,
+    written to sparse/ and to the PLY exactly."""
+    d = _text_model(tmp_path)
+    ids, pids = [2**31, 2**32 + 7], {}
+    lines = (d / "points3D.txt").read_text().splitlines()
+    data = [i for i, ln in enumerate(lines) if ln.strip() and not ln.startswith("#")]
+    for k, i in enumerate(data[:2]):
+        pids[lines[i].split()[0]] = ids[k]
+        lines[i] = " ".join([str(ids[k])] + lines[i].split()[1:])
+    (d / "points3D.txt").write_text("\n".join(lines) + "\n")
+    img = (d / "images.txt").read_text().splitlines()
+    heads = [i for i, ln in enumerate(img) if ln.strip() and not ln.startswith("#") and len(ln.split()) == 10]
+    for h in heads:
+        t = img[h + 1].split()
+        for j in range(2, len(t), 3):
+            t[j] = str(pids.get(t[j], t[j]))
+        img[h + 1] = " ".join(t)
+    (d / "images.txt").write_text("\n".join(img) + "\n")
+    assert set(ids) <= set(pycolmap.Reconstruction(str(d)).point3D_ids())
+    out = tmp_path / "out"
+    p = run("retriangulate", d, "-o", out, "-q")
+    assert p.returncode == 0, p.stderr
+    assert set(ids) <= set(pycolmap.Reconstruction(str(out / "sparse")).point3D_ids())
+    from trimesh.exchange.ply import load_ply
+    with open(out / "points.ply", "rb") as f:
+        v = load_ply(f)["metadata"]["_ply_raw"]["vertex"]["data"]
+    full = (v["point3D_id_hi"].astype(np.uint64) << np.uint64(32)) | v["point3D_id_lo"].astype(np.uint64)
+    assert set(ids) <= set(int(i) for i in full)
+
+
+def test_ply_keeps_64_bit_ids_exact(tmp_path):
+    from angtri.export import split_id, write_ply
+    from trimesh.exchange.ply import load_ply
+    ids = np.array([1, 2**31, 2**63 + 1, 2**64 - 2], np.uint64)
+    write_ply(tmp_path / "p.ply", np.zeros((4, 3)), np.zeros((4, 3)), **split_id(ids))
+    with open(tmp_path / "p.ply", "rb") as f:
+        v = load_ply(f)["metadata"]["_ply_raw"]["vertex"]["data"]
+    back = (v["point3D_id_hi"].astype(np.uint64) << np.uint64(32)) | v["point3D_id_lo"].astype(np.uint64)
+    assert back.tolist() == ids.tolist()
+
+
+def test_usage_errors_exit_2_with_a_plain_message(tmp_path):
+    p = run("retriangulate", FIXTURES / "pinhole_model", "-o", tmp_path / "o", "--max-error", "abc")
+    assert p.returncode == 2 and "'abc' is not a number" in p.stderr and "_positive" not in p.stderr
+
+
+def test_output_that_cannot_be_created_names_no_temporary(tmp_path):
+    p = run("retriangulate", FIXTURES / "pinhole_model", "-o", "/proc/angtri-out", "-q")
+    line = one_error_line(p)
+    assert ".angtri-" not in line and "/proc/angtri-out" in line
+
+
+def test_same_image_twice_says_zero_baseline(tmp_path):
+    from conftest import REALDATA
+    model = REALDATA / "lund_door_colmap" / "colmap_ground_truth"
+    if not model.is_dir():
+        pytest.skip("real data not found")
+    img = REALDATA / "lund_door_colmap" / "images" / "DSC_0003.JPG"
+    p = run("pair", img, img, "--model", model, "-o", tmp_path / "o", "-q")
+    assert "zero baseline" in one_error_line(p)
+
+
+def test_pose_file_values_are_checked(tmp_path):
+    d = json.loads((FIXTURES / "pair_fisheye" / "pose.json").read_text())
+    for change in ({"width": 10**30}, {"params": [-1.0] + d["camera0"]["params"][1:]}):
+        bad = dict(d, camera0=dict(d["camera0"], **change))
+        pose = tmp_path / "pose.json"
+        pose.write_text(json.dumps(bad))
+        p = run("pair", FIXTURES / "pair_fisheye" / "image0.jpg", FIXTURES / "pair_fisheye" / "image1.jpg",
+                "--pose", pose, "-o", tmp_path / "o", "-q")
+        one_error_line(p)
+        assert not (tmp_path / "o").exists()
+
+
+def test_python_dash_m_and_version():
+    p = run("--version")
+    assert p.returncode == 0 and p.stdout.startswith("angtri ")
