@@ -50,8 +50,9 @@ def middlebury_depth_error(scene, X, u0, v0):
     truth at their image-0 pixels (u0, v0, COLMAP convention); NaN where the
     ground truth is unknown."""
     disp = scene["disparity"][np.floor(v0).astype(int), np.floor(u0).astype(int)]
-    z = scene["baseline"] * scene["K0"][0, 0] / (disp + scene["doffs"])
-    rel = np.abs(X[:, 2] - z) / z
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = scene["baseline"] * scene["K0"][0, 0] / (disp + scene["doffs"])
+        rel = np.abs(X[:, 2] - z) / z
     return np.where(np.isfinite(disp), rel, np.nan)
 
 

@@ -249,22 +249,21 @@ def fountain_problems(root, a=4, b=5, max_features=8192):
     """Fountain-P11: SIFT matches of two images along their ground-truth
     epipolar geometry (as `angtri pair` finds them)."""
     import cv2
-    from .matching import detect, epipolar_match
+    from .datasets import strecha_camera
+    from .matching import epipolar_match, features
     root = Path(root)
 
     def camera(i):
-        v = np.array((root / "gt_dense_cameras" / f"{i:04d}.jpg.camera").read_text().split(), float)
-        K, Rwc, C = v[:9].reshape(3, 3), v[12:21].reshape(3, 3), v[21:24]
-        U, _, Vt = np.linalg.svd(Rwc)
-        R = (U @ Vt).T
-        return K, (R, -R @ C)
+        K, R, t = strecha_camera(root / "gt_dense_cameras" / f"{i:04d}.jpg.camera")
+        return K, (R, t)
     (K, p0), (_, p1) = camera(a), camera(b)
     K = K.copy()
     K[:2, 2] += 0.5          # COLMAP pixel convention, as angtri reads keypoints
     xy = []
     for i in (a, b):
         img = cv2.imread(str(root / "images" / f"{i:04d}.jpg"), cv2.IMREAD_COLOR)
-        xy.append(detect(img, "sift", max_features))
+        ft = features(img, "sift", max_features)
+        xy.append((ft.xy, ft.desc))
     Ki = np.linalg.inv(K)
     f = [np.column_stack([k[0], np.ones(len(k[0]))]) @ Ki.T for k in xy]
     R, t = p1[0] @ p0[0].T, p1[1] - p1[0] @ p0[0].T @ p0[1]

@@ -252,7 +252,7 @@ def run_pair(image0, image1, output, pose=None, model=None, method="l1", feature
 
 
 def _removed(stages):
-    names = [k for k in stages if k != "keypoints"]
+    names = [k for k in stages if k not in ("keypoints", "candidates")]
     return {b: stages[a] - stages[b] for a, b in zip(names, names[1:])}
 
 
