@@ -1,5 +1,6 @@
 """Read, validate and write COLMAP models (binary and text)."""
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -487,3 +488,84 @@ def group(keys):
     uniq, start = np.unique(keys[order], return_index=True)
     bounds = np.append(start, len(keys))
     return [(int(k), order[bounds[i]:bounds[i + 1]]) for i, k in enumerate(uniq)]
+
+
+# --- writing binary models from arrays ---------------------------------------------
+# COLMAP's documented binary layout, written from arrays in a few numpy/numba
+# passes (pycolmap's per-object API costs ~1 us per point2D). Cameras and poses
+# are written from the values read (`read_files`), so they are bit-identical.
+
+def _cameras_bin(cams):
+    out = [np.uint64(len(cams)).tobytes()]
+    for cid in sorted(cams):
+        mid, w, h, params = cams[cid]
+        out.append(struct.pack("<IiQQ", cid, mid, w, h) + np.asarray(params, "<f8").tobytes())
+    return b"".join(out)
+
+
+def _images_bin(imgs, points2D):
+    """points2D: {image_id: (xy (n, 2), point3D_ids (n,) uint64)}."""
+    out = [np.uint64(len(imgs)).tobytes()]
+    rec = np.dtype([("xy", "<f8", 2), ("id", "<u8")])
+    for iid in sorted(imgs):
+        q, t, cid, name = imgs[iid][:4]
+        xy, ids = points2D[iid]
+        p = np.empty(len(xy), rec)
+        p["xy"], p["id"] = xy, ids
+        out.append(struct.pack("<I", iid) + np.asarray(q, "<f8").tobytes() + np.asarray(t, "<f8").tobytes()
+                   + struct.pack("<I", cid) + name.encode() + b"\0" + np.uint64(len(xy)).tobytes()
+                   + p.tobytes())
+    return b"".join(out)
+
+
+@njit(cache=True)
+def _fill_points3D(buf, ids, xyz, rgb, err, ptr, el):
+    buf[0:8].view(np.uint64)[0] = len(ids)
+    o = 8
+    for k in range(len(ids)):
+        buf[o:o + 8].view(np.uint64)[0] = ids[k]
+        for i in range(3):
+            buf[o + 8 + 8 * i:o + 16 + 8 * i].view(np.float64)[0] = xyz[k, i]
+            buf[o + 32 + i] = rgb[k, i]
+        buf[o + 35:o + 43].view(np.float64)[0] = err[k]
+        L = ptr[k + 1] - ptr[k]
+        buf[o + 43:o + 51].view(np.uint64)[0] = L
+        o += 51
+        for j in range(ptr[k], ptr[k + 1]):
+            buf[o:o + 4].view(np.uint32)[0] = el[j, 0]
+            buf[o + 4:o + 8].view(np.uint32)[0] = el[j, 1]
+            o += 8
+
+
+def _points3D_bin(ids, xyz, rgb, err, ptr, el):
+    buf = np.zeros(8 + 51 * len(ids) + 8 * int(ptr[-1]), np.uint8)
+    _fill_points3D(buf, np.asarray(ids, np.uint64), np.ascontiguousarray(xyz, np.float64),
+                   np.ascontiguousarray(rgb, np.uint8), np.ascontiguousarray(err, np.float64),
+                   np.asarray(ptr, np.int64), np.ascontiguousarray(el, np.uint32))
+    return buf.tobytes()
+
+
+def write_binary(folder, source, files, points2D, points3D):
+    """Write a binary model into `folder`: cameras and poses as read from
+    `source` (`files = read_files(source)`; rigs.bin and frames.bin copied
+    byte for byte from a binary model, or converted by pycolmap from a text
+    one), `points2D` {image_id: (xy, point3D_ids uint64, 2^64-1 for none)}
+    and `points3D` (ids, xyz, rgb, error, ptr, elements (image_id,
+    point2D_idx))."""
+    import shutil
+    import tempfile
+    folder, source = Path(folder), Path(source)
+    (folder / "cameras.bin").write_bytes(_cameras_bin(files["cameras"]))
+    (folder / "images.bin").write_bytes(_images_bin(files["images"], points2D))
+    (folder / "points3D.bin").write_bytes(_points3D_bin(*points3D))
+    if files["format"] == "bin" and (source / "frames.bin").is_file():
+        for f in ("rigs.bin", "frames.bin"):
+            if (source / f).is_file():
+                shutil.copyfile(source / f, folder / f)
+    elif (source / "frames.txt").is_file() or files["format"] == "txt":
+        rec = pycolmap.Reconstruction(str(source))
+        with tempfile.TemporaryDirectory(prefix="angtri-") as tmp:
+            rec.write_binary(tmp)
+            for f in ("rigs.bin", "frames.bin"):
+                if (Path(tmp) / f).is_file():
+                    shutil.copyfile(Path(tmp) / f, folder / f)

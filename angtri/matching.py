@@ -22,7 +22,9 @@ The matcher ("verified", the default) runs these stages, each counted:
    20 degrees and 0.35 octaves;
 5. dense: a 9x9 patch warped by that plane, slid along the epipolar line
    (+-8 px) in the other image, NCC over the window and its four halves,
-   both ways: every profile must peak within 1 px of the match;
+   both ways: in no profile may a shift beyond 1 px beat the best within
+   1 px by more than half a standard error (Fisher's z), so a clear peak
+   elsewhere rejects the match and a flat profile on weak texture does not;
 6. depth support: at least 4 of the 16 nearest survivors in image 0 at a
    depth within 2% of the point's own.
 The "fast" matcher stops after stage 2 (the behaviour of angtri 0.1).
@@ -343,12 +345,13 @@ def _ncc(p, q, mask):
 
 
 @njit(parallel=True, cache=True)
-def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, windows=5, min_std=2.0,
-                 half_tol_px=1.0):
+def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, margin):
     """For each match: patch of imgA around xa (offsets in [-radius,
     radius]^2), compared by NCC with imgB sampled at xb + s e + J offset for
-    shifts s in [-reach, reach] (0.5 px steps); True when the profiles over
-    the whole window and its four halves all peak within tol_px of s = 0.
+    shifts s in [-reach, reach] (0.5 px steps); True when, for the whole
+    window and each of its four halves, no shift further than tol_px from
+    s = 0 correlates better than the best within tol_px by more than
+    `margin` standard errors.
     A match whose patches at s = 0 do not lie inside both images cannot be
     checked and passes (shifts that leave the image are skipped)."""
     side = 2 * radius + 1
@@ -388,19 +391,8 @@ def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, windows=5, min
         if not inside:
             ok[m] = True
             continue
-        # A half with no texture above the noise floor says nothing: skip it.
-        use = np.zeros(5, np.bool_)
-        for w in range(windows):
-            n_ = 0
-            s1 = s2 = 0.0
-            for i in range(P):
-                if masks[w, i]:
-                    n_ += 1
-                    s1 += p[i]
-                    s2 += p[i] * p[i]
-            use[w] = w == 0 or (s2 / n_ - (s1 / n_) ** 2) > min_std * min_std
-        best = np.full(5, -np.inf)
-        arg = np.zeros(5)
+        near = np.full(5, -np.inf)   # best NCC within tol_px of the match
+        far = np.full(5, -np.inf)    # best NCC further along the epipolar line
         for si in range(steps):
             s = -reach + 0.5 * si
             valid = True
@@ -415,29 +407,36 @@ def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, windows=5, min
                     q[i * side + j] = v
             if not valid:
                 continue
-            for w in range(windows):
-                if not use[w]:
-                    continue
+            for w in range(5):
                 c = _ncc(p, q, masks[w])
-                if c > best[w]:
-                    best[w], arg[w] = c, s
+                if abs(s) <= tol_px:
+                    near[w] = max(near[w], c)
+                else:
+                    far[w] = max(far[w], c)
+        # A profile fails when a peak away from the match beats the best near
+        # it by more than `margin` standard errors of a correlation (Fisher's
+        # z, se = sqrt(2 / (n - 3)) for the difference of two): a flat
+        # profile on weak texture is not evidence against the match.
         good = True
-        for w in range(windows):
-            if use[w] and not (best[w] > -np.inf and abs(arg[w]) <= (tol_px if w == 0 else half_tol_px)):
+        for w in range(5):
+            n_w = P if w == 0 else side * (radius + 1)
+            zn = math.atanh(min(near[w], 0.999999)) if near[w] > -1 else -np.inf
+            zf = math.atanh(min(far[w], 0.999999)) if far[w] > -1 else -np.inf
+            if not (near[w] > -np.inf) or zf - zn > margin * math.sqrt(2.0 / (n_w - 3)):
                 good = False
         ok[m] = good
     return ok
 
 
-def dense_check(f0, f1, xy0, xy1, J, e0, e1, radius=4, reach=8, tol_px=1.0):
+def dense_check(f0, f1, xy0, xy1, J, e0, e1, radius=4, reach=8, tol_px=1.0, margin=0.5):
     """Left-right dense check of `_dense_check`, image 0 -> 1 and back."""
     g0 = np.ascontiguousarray(f0.gray, dtype=np.float32)
     g1 = np.ascontiguousarray(f1.gray, dtype=np.float32)
     Jinv = np.linalg.inv(np.where(np.isfinite(J), J, 0) + 1e-12 * np.eye(2))
     fwd = _dense_check(g0, g1, np.ascontiguousarray(xy0), np.ascontiguousarray(xy1),
-                       np.ascontiguousarray(e1), np.ascontiguousarray(J), radius, reach, tol_px)
+                       np.ascontiguousarray(e1), np.ascontiguousarray(J), radius, reach, tol_px, margin)
     bwd = _dense_check(g1, g0, np.ascontiguousarray(xy1), np.ascontiguousarray(xy0),
-                       np.ascontiguousarray(e0), np.ascontiguousarray(Jinv), radius, reach, tol_px)
+                       np.ascontiguousarray(e0), np.ascontiguousarray(Jinv), radius, reach, tol_px, margin)
     return fwd & bwd
 
 
