@@ -113,7 +113,7 @@ def features(img, kind="sift", max_features=None, upsample=None) -> Features:
 
 # --- stage 1-2: candidates along the epipolar planes, mutual best ------------------
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q_is_0, q, k):
     """The L1 test and the cheirality test of query q against target k."""
     triple = cq[q, 0] * mk[k, 0] + cq[q, 1] * mk[k, 1] + cq[q, 2] * mk[k, 2]
@@ -140,60 +140,60 @@ def _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q_is_0, q, k):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True, inline="always")
 def _dist(dq, dk, q, k):
-    d = 0
+    d = np.float32(0.0)
     for j in range(dq.shape[1]):
-        e = np.int32(dq[q, j]) - np.int32(dk[k, j])
+        e = dq[q, j] - dk[k, j]
         d += e * e
     return d
 
 
 @njit(parallel=True, cache=True)
-def _best_two(mq, cq, sq, phq, mk, sk, order, phk_sorted, near, s_cut, t, dq, dk,
+def _best_two(mq, cq, sq, phq, mk, sk, blocks, block_s, phk, t, dq, dk,
               sin_tol, sin_far, q_is_0, out_best, out_d1, out_d2, out_n):
     """For each query ray its two nearest candidates by descriptor (squared
-    L2) and its number of candidates. Targets with |t x m| >= s_cut are
-    visited in order of epipolar-plane angle (phk_sorted, angles in [0, pi))
-    within a window that holds every candidate; the few near the epipole
-    (`near`) are always visited."""
-    nk = len(order)
+    L2) and its number of candidates. The targets (mk, sk, dk, phk) come in
+    blocks (rows blocks[b]:blocks[b+1]) of |t x m| >= block_s[b], each sorted
+    by epipolar-plane angle phk in [0, pi): a candidate of a query lies
+    within asin(sin_tol / min(|t x m_q|, block_s[b])) of its plane angle
+    (the L1 test below, with |t x m_k| >= block_s[b]), so each block is
+    visited in that window only, over contiguous rows."""
     for q in prange(mq.shape[0]):
         best, d1, d2, n = -1, np.inf, np.inf, 0
-        b = sin_tol / max(min(sq[q], s_cut), 1e-300)
-        if b >= 1.0:
-            ranges = ((0.0, np.pi), (0.0, 0.0))
-        else:
-            w = math.asin(b)
-            lo, hi = phq[q] - w, phq[q] + w
-            if lo < 0:
-                ranges = ((0.0, hi), (lo + np.pi, np.pi))
-            elif hi > np.pi:
-                ranges = ((lo, np.pi), (0.0, hi - np.pi))
+        for blk in range(len(blocks) - 1):
+            lo_row, hi_row = blocks[blk], blocks[blk + 1]
+            if hi_row == lo_row:
+                continue
+            b = sin_tol / max(min(sq[q], block_s[blk]), 1e-300)
+            if b >= 1.0:
+                ranges = ((-1.0, 4.0), (0.0, 0.0))
             else:
-                ranges = ((lo, hi), (0.0, 0.0))
-        for r in range(3):
-            if r < 2:
+                w = math.asin(b)
+                lo, hi = phq[q] - w, phq[q] + w
+                if lo < 0:
+                    ranges = ((0.0, hi), (lo + np.pi, 4.0))
+                elif hi > np.pi:
+                    ranges = ((lo, 4.0), (0.0, hi - np.pi))
+                else:
+                    ranges = ((lo, hi), (0.0, 0.0))
+            ph = phk[lo_row:hi_row]
+            for r in range(2):
                 a, z = ranges[r]
                 if not z > a:
                     continue
-                i0 = np.searchsorted(phk_sorted, a)
-                i1 = np.searchsorted(phk_sorted, z, side="right")
-                count = i1 - i0
-            else:
-                i0, count = 0, len(near)
-            for j in range(count):
-                k = order[i0 + j] if r < 2 else near[j]
-                if not _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q_is_0, q, k):
-                    continue
-                n += 1
-                d = _dist(dq, dk, q, k)
-                if d < d1:
-                    best, d2, d1 = k, d1, d
-                elif d < d2:
-                    d2 = d
+                k0 = lo_row + np.searchsorted(ph, a)
+                k1 = lo_row + np.searchsorted(ph, z, side="right")
+                for k in range(k0, k1):
+                    if not _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q_is_0, q, k):
+                        continue
+                    n += 1
+                    d = _dist(dq, dk, q, k)
+                    if d < d1:
+                        best, d2, d1 = k, d1, d
+                    elif d < d2:
+                        d2 = d
         out_best[q], out_d1[q], out_d2[q], out_n[q] = best, d1, d2, n
-    return nk
 
 
 def _plane_angles(c, t):
@@ -214,27 +214,30 @@ def epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.7, binary=False):
     def unit(v):
         v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
         return np.ascontiguousarray(v / np.linalg.norm(v, axis=-1, keepdims=True))
-    d0 = np.ascontiguousarray(np.asarray(d0).astype(np.uint8, copy=False))
-    d1 = np.ascontiguousarray(np.asarray(d1).astype(np.uint8, copy=False))
+    d0 = np.ascontiguousarray(np.asarray(d0), dtype=np.float32)
+    d1 = np.ascontiguousarray(np.asarray(d1), dtype=np.float32)
     t = unit(t)[0]
     m0, m1 = unit(np.asarray(f0) @ np.asarray(R).T), unit(f1)
     c0, c1 = np.cross(t, m0), np.cross(t, m1)
     s0, s1 = np.linalg.norm(c0, axis=1), np.linalg.norm(c1, axis=1)
     ph0, ph1 = _plane_angles(c0, t), _plane_angles(c1, t)
     sin_tol, sin_far = math.sin(tol), math.sin(min(4 * tol, math.pi / 2))
-    s_cut = min(1.0, 20 * sin_tol)
+    # tiers of |t x m| (sine of the angle to the epipole): a tight window
+    # for the many rays far from the epipole, a wider one for the few near it
+    tiers = np.array([0.5, 0.1, min(0.1, 20 * sin_tol), 0.0])
     out = []
     for mq, cq, sq, pq, mk, sk, pk, dq, dk, q0 in ((m0, c0, s0, ph0, m1, s1, ph1, d0, d1, True),
                                                    (m1, c1, s1, ph1, m0, s0, ph0, d1, d0, False)):
         n = len(mq)
-        far = np.flatnonzero(sk >= s_cut)
-        order = far[np.argsort(pk[far], kind="stable")]
-        near = np.flatnonzero(~(sk >= s_cut))
+        tier = np.searchsorted(-tiers, -np.nan_to_num(sk), side="left")   # sk >= tiers[tier]
+        perm = np.lexsort((pk, tier))
+        blocks = np.searchsorted(tier[perm], np.arange(len(tiers) + 1)).astype(np.int64)
         best, e1, e2, cnt = np.empty(n, np.int64), np.empty(n), np.empty(n), np.empty(n, np.int64)
         if n and len(mk):
-            _best_two(mq, np.ascontiguousarray(cq), sq, pq, mk, sk, order,
-                      np.ascontiguousarray(pk[order]), near, s_cut, t, dq, dk, sin_tol, sin_far, q0,
-                      best, e1, e2, cnt)
+            _best_two(mq, np.ascontiguousarray(cq), sq, pq, mk[perm], sk[perm], blocks, tiers,
+                      np.ascontiguousarray(pk[perm]), t, dq, dk[perm],
+                      sin_tol, sin_far, q0, best, e1, e2, cnt)
+            best = np.where(best >= 0, perm[np.maximum(best, 0)], -1)
         else:
             best[:], cnt[:] = -1, 0
         # Lowe's ratio on distances: squared L2 for float descriptors,
