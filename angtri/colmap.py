@@ -24,7 +24,7 @@ def model_format(path) -> str:
     for ext in ("bin", "txt"):
         have = [(path / f"{f}.{ext}").is_file() for f in FILES]
         if all(have):
-            empty = [f"{f}.{ext}" for f in FILES if (path / f"{f}.{ext}").stat().st_size == 0]
+            empty = [f"{f}.{ext}" for f in FILES if ext == "bin" and (path / f"{f}.{ext}").stat().st_size == 0]
             if empty:
                 raise ModelError(f"{path}: empty file {empty[0]}")
             return ext

@@ -64,3 +64,24 @@ def strecha_camera(path):
     U, _, Vt = np.linalg.svd(Rwc)  # printed to 6 digits
     R = (U @ Vt).T
     return K, R, -R @ C
+
+
+def strecha_model(root, out):
+    """Write a COLMAP text model of a Strecha scene's ground-truth cameras
+    (one PINHOLE camera per image, principal point +0.5 for COLMAP's pixel
+    convention, no points) into `out`; returns `out`."""
+    from scipy.spatial.transform import Rotation
+    root, out = Path(root), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cams, imgs = [], []
+    for k, f in enumerate(sorted((root / "gt_dense_cameras").glob("*.camera")), 1):
+        K, R, t = strecha_camera(f)
+        K, t = K.tolist(), [float(v) for v in t]
+        w, h = (int(v) for v in f.read_text().split()[-2:])
+        cams.append(f"{k} PINHOLE {w} {h} {K[0][0]!r} {K[1][1]!r} {K[0][2] + 0.5!r} {K[1][2] + 0.5!r}")
+        x, y, z, qw = (float(v) for v in Rotation.from_matrix(R).as_quat())
+        imgs.append(f"{k} {qw!r} {x!r} {y!r} {z!r} {t[0]!r} {t[1]!r} {t[2]!r} {k} {f.name[:-len('.camera')]}\n")
+    (out / "cameras.txt").write_text("\n".join(cams) + "\n")
+    (out / "images.txt").write_text("\n".join(imgs) + "\n")
+    (out / "points3D.txt").write_text("")
+    return out

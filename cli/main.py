@@ -54,7 +54,8 @@ def _ratio(s):
 def _output_options(p):
     """-o/--output, --overwrite and -q, as every command takes them."""
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder (created whole, or not at all)")
-    p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier angtri output "
+                   "(never a folder angtri did not write, nor one holding an input)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
 
 
@@ -66,6 +67,29 @@ def _method_options(p, error_of, angle_of):
                    help=f"max angular error of {error_of}, degrees (default: 2, as COLMAP)")
     p.add_argument("--min-parallax", type=_positive_deg, default=1.5, metavar="DEG",
                    help=f"min triangulation angle{angle_of}, degrees (default: 1.5, as COLMAP)")
+
+
+def _matcher_options(p):
+    """Features and matcher options, as `pair` and `triangulate` take them."""
+    p.add_argument("--features", choices=("sift", "orb", "akaze", "brisk"), default="sift",
+                   help="OpenCV detector and descriptor (default: sift)")
+    p.add_argument("--matcher", choices=("verified", "fast"), default="verified",
+                   help="verified (default): mutual epipolar matches, then kept only if they "
+                   "triangulate within 1 px, agree in orientation and scale with their neighbours "
+                   "through the local plane, pass a dense left-right NCC check along the epipolar "
+                   "line, and have depth support; fast: mutual ratio-tested epipolar matches only "
+                   "(angtri 0.1)")
+    p.add_argument("--max-features", type=_positive_int, default=None, metavar="N",
+                   help="keypoints per image, strongest first (default: 32768 for SIFT, 8192 "
+                   "otherwise). SIFT runs on the image upsampled x2 when its longer side is under "
+                   "1600 px (small sharp images gain repeatable fine-scale keypoints)")
+    p.add_argument("--epipolar-px", type=_positive_float, default=2.0, metavar="PX",
+                   help="matching tolerance: how far (in pixels at the image centre) a ray may "
+                   "be moved to meet the other's epipolar plane (default: 2)")
+    p.add_argument("--ratio", type=_ratio, default=None, metavar="R",
+                   help="Lowe's ratio test against the second-best epipolar candidate (default: "
+                   "0.9 with the verified matcher, a safety net; 0.7 with fast, stricter than "
+                   "Lowe's image-wide 0.8 because fewer keypoints compete)")
 
 
 def build_parser():
@@ -102,26 +126,30 @@ def build_parser():
                      "name): cameras and poses from it, points in its world frame")
     _output_options(q)
     _method_options(q, "a ray", "")
-    q.add_argument("--features", choices=("sift", "orb", "akaze", "brisk"), default="sift",
-                   help="OpenCV detector and descriptor (default: sift)")
-    q.add_argument("--matcher", choices=("verified", "fast"), default="verified",
-                   help="verified (default): mutual epipolar matches, then kept only if they "
-                   "triangulate within 1 px, agree in orientation and scale with their neighbours "
-                   "through the local plane, pass a dense left-right NCC check along the epipolar "
-                   "line, and have depth support; fast: mutual ratio-tested epipolar matches only "
-                   "(angtri 0.1)")
-    q.add_argument("--max-features", type=_positive_int, default=None, metavar="N",
-                   help="keypoints per image, strongest first (default: 32768 for SIFT, 8192 "
-                   "otherwise). SIFT runs on the image upsampled x2 when its longer side is under "
-                   "1600 px (small sharp images gain repeatable fine-scale keypoints)")
-    q.add_argument("--epipolar-px", type=_positive_float, default=2.0, metavar="PX",
-                   help="matching tolerance: how far (in pixels at the image centre) a ray may "
-                   "be moved to meet the other's epipolar plane (default: 2)")
-    q.add_argument("--ratio", type=_ratio, default=None, metavar="R",
-                   help="Lowe's ratio test against the second-best epipolar candidate (default: "
-                   "0.9 with the verified matcher, a safety net; 0.7 with fast, stricter than "
-                   "Lowe's image-wide 0.8 because fewer keypoints compete)")
+    _matcher_options(q)
 
+    m = sub.add_parser("triangulate", help="a sparse model from posed images (any camera model)",
+                       description="Detect features once per image of a COLMAP model's posed images "
+                       "(found by name under --images), match image pairs along their known epipolar "
+                       "geometry (verified as in `pair`), build tracks (never two keypoints of one image "
+                       "in a track), triangulate them pairwise with the method and the discard rules, "
+                       "refine, and write sparse/ (cameras and poses exactly as given, every image's "
+                       "keypoints as its points2D, the new points3D), points.ply, report.json and "
+                       "report.html into --output. The model's own points3D are ignored.")
+    m.add_argument("model", metavar="MODEL_DIR", help="COLMAP model (binary or text) with cameras and poses")
+    m.add_argument("--images", required=True, metavar="DIR", help="image folder (COLMAP names, sub-folders allowed)")
+    m.add_argument("--pairs", metavar="FILE", help="hloc-style pairs file (`name0 name1` per line). "
+                   "Without it: every pair for up to 20 images; beyond that, for each image the up "
+                   "to 20 others whose view cones overlap its own most (sample rays of each camera "
+                   "model projected into the other, at several depths)")
+    _output_options(m)
+    _method_options(m, "an observation", " of a pair")
+    m.add_argument("--min-track-length", type=_positive_int, default=2, metavar="N",
+                   help="observations a point needs (default: 2: two-view tracks are kept)")
+    m.add_argument("--max-pairs", type=_positive_int, default=10, metavar="N",
+                   help="two-view hypotheses per track, widest parallax first (default: 10)")
+    m.add_argument("--no-refine", action="store_true", help="keep the pure pairwise point")
+    _matcher_options(m)
     e = sub.add_parser("evaluate", help="reproduce the paper's evaluation (Tables 2 and 3, Fig. 5)",
                        description="Run the synthetic protocol of Lee & Civera Sec. 9 (3 camera "
                        "configurations x 8 distances x 5 noise levels, 2,500 points per cloud) and the real "
@@ -214,6 +242,38 @@ def cmd_pair(a):
                   f" reprojection mean {r_['mean']:.3f} px median {r_['median']:.3f} px")
         print(_timing(rep["timing_s"]))
         print(f"wrote {a.output}/points.ply, report.json, report.html ({rep['frame']} frame)")
+
+
+def _bars(quiet):
+    """progress(desc, iterable=None): a stage line, or a bar over the iterable."""
+    if quiet:
+        return lambda desc, seq=None: seq
+    from tqdm import tqdm
+
+    def progress(desc, seq=None):
+        if seq is None:
+            print(f"angtri: {desc}", file=sys.stderr) if sys.stderr.isatty() else None
+            return None
+        return tqdm(seq, desc=f"{desc:<10}", file=sys.stderr, leave=False, disable=None,
+                    unit=" pair" if desc == "matching" else " image")
+    return progress
+
+
+def cmd_triangulate(a):
+    from ..multiview import run_triangulate
+    rep = run_triangulate(a.model, a.images, a.output, a.pairs, a.method, a.max_error, a.min_parallax,
+                          a.min_track_length, a.features, a.max_features, a.epipolar_px, a.ratio,
+                          a.matcher, a.max_pairs, not a.no_refine, a.overwrite, _bars(a.quiet))
+    if not a.quiet:
+        c, r = rep["counts"], rep["reprojection_error_px"]
+        print(f"method {rep['method']}: {rep['model']['posed_images']} images, {rep['pairs']['chosen']}; "
+              f"{c['tracks']} tracks, kept {c['kept']} points ({c['observations']} observations)")
+        print("matches by stage (all pairs): " + " -> ".join(f"{k} {v}" for k, v in rep["matches_by_stage"].items()))
+        if r["mean"] is not None:
+            print(f"reprojection error mean {r['mean']:.3f} px, median {r['median']:.3f} px; "
+                  f"{100 * rep['points_with_mean_error_over_2px']:.2f}% of points over 2 px")
+        print(_timing(rep["timing_s"]))
+        print(f"wrote {a.output}/sparse/, points.ply, report.json, report.html")
 
 
 def cmd_evaluate(a):
