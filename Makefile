@@ -36,13 +36,19 @@ reconstruct: install
 	  --pose data_fixtures/pair_fisheye/pose.json -o $(OUT)/pair_fisheye --overwrite
 	$(BIN)/angtri pair data_fixtures/pair_equirect/image0.jpg data_fixtures/pair_equirect/image1.jpg \
 	  --pose data_fixtures/pair_equirect/pose.json -o $(OUT)/pair_equirect --overwrite
+	$(BIN)/angtri triangulate data_fixtures/multiview_fisheye/model --images data_fixtures/multiview_fisheye/images \
+	  -o $(OUT)/triangulate_fisheye --overwrite
+	$(BIN)/angtri triangulate data_fixtures/multiview_equirect/model --images data_fixtures/multiview_equirect/images \
+	  -o $(OUT)/triangulate_equirect --overwrite
 	@echo "retriangulate outputs: $(OUT)/pinhole $(OUT)/fisheye $(OUT)/equirect (points.ply, sparse/, report.json, report.html)"
 	@echo "pair outputs: $(OUT)/pair_fisheye $(OUT)/pair_equirect (points.ply, report.json, report.html)"
+	@echo "triangulate outputs: $(OUT)/triangulate_fisheye $(OUT)/triangulate_equirect (sparse/, points.ply, report.json, report.html)"
 
 bench: install
 	$(BIN)/python benchmarks/bench_kernels.py
 	$(BIN)/python benchmarks/bench_retriangulate.py
 	$(BIN)/python benchmarks/bench_pair.py
+	$(BIN)/python benchmarks/bench_triangulate.py
 
 fixtures: install
 	$(BIN)/python data_fixtures/make_fixtures.py

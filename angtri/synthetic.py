@@ -4,6 +4,8 @@ Used by the tests and by `angtri evaluate`. All poses are cam_from_world
 (x_cam = R x_world + t); pixels come from a pinhole K with f = 512 and a
 1024 x 1024 image unless said otherwise.
 """
+from pathlib import Path
+
 import numpy as np
 
 F, SIZE = 512.0, 1024
@@ -291,3 +293,34 @@ def room_pair(kind, seed=0):
     R1 = rotation([0.05, 0.15, -0.08])
     c0, c1 = np.array([-0.25, 0.1, -0.3]), np.array([0.25, 0.0, -0.2])
     return cam, (R0, -R0 @ c0), (R1, -R1 @ c1)
+
+
+def room_sequence(kind, n=4, seed=0):
+    """(camera, [cam_from_world (R, t)] * n): a short walk through the room,
+    each camera turned a little more than the last (the multi-view fixtures)."""
+    import pycolmap
+    model, w, h, params = PAIR_KINDS[kind]
+    cam = pycolmap.Camera.create_from_model_name(1, model, 1.0, w, h)
+    cam.params = params
+    poses = []
+    for k in range(n):
+        s = k / max(n - 1, 1)
+        R = rotation([0.04 * np.sin(3 * s), 0.3 - 0.35 * s, 0.05 * s])
+        c = np.array([-0.4 + 0.8 * s, 0.1 - 0.15 * s, -0.3 + 0.2 * s])
+        poses.append((R, -R @ c))
+    return cam, poses
+
+
+def write_text_model(folder, cam, poses, names):
+    """A COLMAP text model of one camera and posed images, no points."""
+    from scipy.spatial.transform import Rotation
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "cameras.txt").write_text(
+        f"1 {cam.model_name} {cam.width} {cam.height} " + " ".join(repr(float(p)) for p in cam.params) + "\n")
+    lines = []
+    for k, ((R, t), name) in enumerate(zip(poses, names), 1):
+        x, y, z, w = (float(v) for v in Rotation.from_matrix(R).as_quat())
+        lines.append(f"{k} {w!r} {x!r} {y!r} {z!r} " + " ".join(repr(float(v)) for v in t) + f" 1 {name}\n")
+    (folder / "images.txt").write_text("\n".join(lines) + "\n")
+    (folder / "points3D.txt").write_text("")

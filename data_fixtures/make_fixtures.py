@@ -52,6 +52,28 @@ def pairs():
         print(f"{out}: {cam.model_name} {cam.width}x{cam.height} pair")
 
 
+def sequences(n=4):
+    """multiview_{fisheye,equirect}/: a rendered walk of n images through the
+    textured room, a COLMAP text model of its cameras and poses (no points)
+    for `angtri triangulate`, and scene.json with the room."""
+    textures = synthetic.room_textures(seed=5)
+    for kind in synthetic.PAIR_KINDS:
+        cam, poses = synthetic.room_sequence(kind, n)
+        out = HERE / f"multiview_{kind}"
+        (out / "images").mkdir(parents=True, exist_ok=True)
+        names = [f"view{k}.jpg" for k in range(n)]
+        for name, (R, t) in zip(names, poses):
+            cv2.imwrite(str(out / "images" / name), synthetic.render_room(cam, R, t, textures),
+                        [cv2.IMWRITE_JPEG_QUALITY, 90])
+        synthetic.write_text_model(out / "model", cam, poses, names)
+        (out / "scene.json").write_text(json.dumps(
+            {"room_half_size": synthetic.ROOM.tolist(),
+             "note": "box room [-h, h]^3, world frame of model/"}, indent=1) + "\n")
+        print(f"{out}: {cam.model_name} {cam.width}x{cam.height}, {n} views")
+
+
 if __name__ == "__main__":
-    models()
-    pairs()
+    import sys
+    todo = sys.argv[1:] or ["models", "pairs", "sequences"]
+    for name in todo:
+        globals()[name]()
