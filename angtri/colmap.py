@@ -383,7 +383,7 @@ def read_model(path, need_points=True, with_arrays=False):
         raise ModelError(f"{path}: {str(e).splitlines()[0][:200]}") from None
     if rec.num_reg_images() == 0:
         raise ModelError(f"{path}: the model has no registered images")
-    return (rec, track_arrays(files)) if with_arrays else rec
+    return (rec, {**track_arrays(files), "files": files}) if with_arrays else rec
 
 
 def with_points(rec: pycolmap.Reconstruction, point_ids, xyz, colors, tracks, errors):

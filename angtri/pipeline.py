@@ -102,8 +102,8 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     colors, unreadable = obs.rgb, []
     if images is not None:
         colors, unreadable = colours_from_images(rec, obs, tr.inlier, files, obs.rgb)
-    out_rec = colmap.with_points(rec, obs.point_ids[kept], tr.points[kept], colors[kept],
-                                 colmap.inlier_tracks(obs, tr.inlier, kept), rep_mean[kept])
+    points2D, points3D = model_points(arrays["files"], obs, tr.inlier, kept, tr.points,
+                                      colors, rep_mean)
     options = {"model": str(model_dir), "method": method, "max_error_deg": max_error_deg,
                "min_parallax_deg": min_parallax_deg, "max_pairs": max_pairs, "refine": refine,
                "images": None if images is None else str(images)}
@@ -134,7 +134,7 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
                          error=np.degrees(res.mean_error), parallax=np.degrees(res.parallax),
                          n_inliers=res.n_inliers, **export.split_id(res.point_ids))
         (tmp / "sparse").mkdir()
-        out_rec.write_binary(str(tmp / "sparse"))
+        colmap.write_binary(tmp / "sparse", model_dir, arrays["files"], points2D, points3D)
         timing["write"] = time.perf_counter() - t
         t = time.perf_counter()
         _html(tmp / "report.html", rep, rec, ang_in, rep_in, tr, rep_ours, obs, n_in, rep_mean)
@@ -142,6 +142,23 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
         timing["total"] = time.perf_counter() - t_start
         report.write_json(tmp / "report.json", rep)
     return rep
+
+
+def model_points(files, obs, inlier, kept, points, colours, errors):
+    """(points2D, points3D) for `colmap.write_binary`: the kept tracks with
+    their inlier observations, ids kept; each image's points2D as read, the
+    point3D ids of observations no longer in a track cleared."""
+    rows = inlier & np.isin(obs.row_track, kept)
+    pid = obs.point_ids[obs.row_track[rows]]
+    points2D = {}
+    for iid, (_, _, _, _, xy, _) in files["images"].items():
+        points2D[iid] = (xy, np.full(len(xy), colmap.INVALID_POINT3D, np.uint64))
+    for iid, r in colmap.group(obs.image_ids[rows]):
+        points2D[iid][1][obs.point2D_idx[rows][r]] = pid[r]
+    n_in = np.bincount(obs.row_track[rows], minlength=len(obs.ptr) - 1)[kept]
+    ptr = np.concatenate([[0], np.cumsum(n_in)]).astype(np.int64)
+    el = np.column_stack([obs.image_ids[rows], obs.point2D_idx[rows]]).astype(np.uint32)
+    return points2D, (obs.point_ids[kept], points[kept], colours[kept], errors[kept], ptr, el)
 
 
 def per_image_rows(rec, obs, inlier, rep_err, ang_err):

@@ -199,3 +199,30 @@ def test_pixel_metric_is_first_order_reprojection_error(kind):
     ok = np.isfinite(exact)
     assert ok.mean() > 0.95
     np.testing.assert_allclose(first_order[ok], exact[ok], rtol=0.02, atol=1e-3)
+
+
+def test_written_model_equals_pycolmaps_own(tmp_path):
+    """sparse/ is written from arrays by angtri; pycolmap reads it as the
+    model its own writer gives for the same result (to_reconstruction)."""
+    import pycolmap
+    from angtri.pipeline import run_retriangulate
+    from conftest import FIXTURES
+    for kind in ("pinhole", "fisheye"):
+        model = FIXTURES / f"{kind}_model"
+        run_retriangulate(model, tmp_path / kind)
+        ours = pycolmap.Reconstruction(str(tmp_path / kind / "sparse"))
+        rec = pycolmap.Reconstruction(str(model))
+        ref = angtri.to_reconstruction(rec, angtri.retriangulate(rec))
+        assert sorted(ours.point3D_ids()) == sorted(ref.point3D_ids())
+        for pid in ref.point3D_ids():
+            a, b = ours.points3D[pid], ref.points3D[pid]
+            np.testing.assert_allclose(a.xyz, b.xyz, rtol=0, atol=1e-12)
+            assert [(e.image_id, e.point2D_idx) for e in a.track.elements] == \
+                   [(e.image_id, e.point2D_idx) for e in b.track.elements]
+            assert abs(a.error - b.error) < 1e-9
+        for iid in rec.images:
+            assert np.array_equal(ours.images[iid].cam_from_world().matrix(),
+                                  rec.images[iid].cam_from_world().matrix())
+            pa = [p.point3D_id if p.has_point3D() else -1 for p in ours.images[iid].points2D]
+            pb = [p.point3D_id if p.has_point3D() else -1 for p in ref.images[iid].points2D]
+            assert pa == pb
