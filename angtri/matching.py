@@ -329,22 +329,19 @@ def _bilinear(img, x, y):
             + a * ((1 - b) * img[i + 1, j] + b * img[i + 1, j + 1]))
 
 
-@njit(cache=True)
-def _ncc(p, q, mask):
-    n = 0
-    sp = sq = spp = sqq = spq = 0.0
-    for i in range(len(p)):
-        if mask[i]:
-            n += 1
-            sp += p[i]
-            sq += q[i]
-            spp += p[i] * p[i]
-            sqq += q[i] * q[i]
-            spq += p[i] * q[i]
-    vp, vq = spp - sp * sp / n, sqq - sq * sq / n
-    if not (vp > 1e-6 and vq > 1e-6):
-        return np.nan
-    return (spq - sp * sq / n) / math.sqrt(vp * vq)
+@njit(cache=True, inline="always")
+def _in_window(w, i, j, radius):
+    """Window 0: the whole patch; 1, 2: its left, right halves; 3, 4: top,
+    bottom (each half includes the centre line)."""
+    if w == 0:
+        return True
+    if w == 1:
+        return j <= radius
+    if w == 2:
+        return j >= radius
+    if w == 3:
+        return i <= radius
+    return i >= radius
 
 
 @njit(parallel=True, cache=True)
@@ -359,20 +356,14 @@ def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, margin):
     checked and passes (shifts that leave the image are skipped)."""
     side = 2 * radius + 1
     P = side * side
-    masks = np.zeros((5, P), np.bool_)
-    for i in range(side):
-        for j in range(side):
-            k = i * side + j
-            masks[0, k] = True
-            masks[1, k] = j <= radius
-            masks[2, k] = j >= radius
-            masks[3, k] = i <= radius
-            masks[4, k] = i >= radius
     steps = 4 * reach + 1
     ok = np.zeros(len(xa), np.bool_)
     for m in prange(len(xa)):
+        # window 0 is the whole patch, 1-4 its left, right, top, bottom halves
         p = np.empty(P)
-        q = np.empty(P)
+        n = np.zeros(5)
+        sp = np.zeros(5)
+        spp = np.zeros(5)
         good = True
         for i in range(side):
             for j in range(side):
@@ -380,6 +371,11 @@ def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, margin):
                 if not np.isfinite(v):
                     good = False
                 p[i * side + j] = v
+                for w in range(5):
+                    if _in_window(w, i, j, radius):
+                        n[w] += 1
+                        sp[w] += v
+                        spp[w] += v * v
         if not good:
             ok[m] = True
             continue
@@ -396,8 +392,14 @@ def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, margin):
             continue
         near = np.full(5, -np.inf)   # best NCC within tol_px of the match
         far = np.full(5, -np.inf)    # best NCC further along the epipolar line
+        sq = np.empty(5)
+        sqq = np.empty(5)
+        spq = np.empty(5)
         for si in range(steps):
             s = -reach + 0.5 * si
+            sq[:] = 0.0
+            sqq[:] = 0.0
+            spq[:] = 0.0
             valid = True
             for i in range(side):
                 for j in range(side):
@@ -407,11 +409,23 @@ def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, margin):
                     v = _bilinear(imgB, x, y)
                     if not np.isfinite(v):
                         valid = False
-                    q[i * side + j] = v
+                        break
+                    pv = p[i * side + j]
+                    for w in range(5):
+                        if _in_window(w, i, j, radius):
+                            sq[w] += v
+                            sqq[w] += v * v
+                            spq[w] += pv * v
+                if not valid:
+                    break
             if not valid:
                 continue
             for w in range(5):
-                c = _ncc(p, q, masks[w])
+                vp = spp[w] - sp[w] * sp[w] / n[w]
+                vq = sqq[w] - sq[w] * sq[w] / n[w]
+                if not (vp > 1e-6 and vq > 1e-6):
+                    continue
+                c = (spq[w] - sp[w] * sq[w] / n[w]) / math.sqrt(vp * vq)
                 if abs(s) <= tol_px:
                     near[w] = max(near[w], c)
                 else:

@@ -414,7 +414,9 @@ def run_triangulate(model_dir, images, output, pairs=None, method="l1", max_erro
         timing["write"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         c = rep["counts"]
-        summary = [("method", method), ("model", str(model_dir)), ("images", f"{len(ids)} posed, from {images}"),
+        timing["total"] = t0 - t_start
+        summary = [("method", method), ("model", str(model_dir)), ("total time", f"{timing['total']:.1f} s"),
+                   ("images", f"{len(ids)} posed, from {images}"),
                    ("pairs", how),
                    ("matches by stage (all pairs)", " → ".join(f"{a} {b}" for a, b in res.stages.items())),
                    ("tracks", f"{T} built ({res.refused} joins refused: two keypoints of one image), "

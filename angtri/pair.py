@@ -228,7 +228,8 @@ def run_pair(image0, image1, output, pose=None, model=None, method="l1", feature
                    ("matches by stage", " → ".join(f"{k} {v}" for k, v in stages.items()
                                                    if k != "keypoints")),
                    ("kept", f"{c['kept']} ({100 * c['kept'] / max(c['candidate_matches'], 1):.1f}% of the mutual matches)"),
-                   ("frame", rep["frame"])] + [("warning", w) for w in rep["warnings"]]
+                   ("frame", rep["frame"]),
+                   ("total time", f"{time.perf_counter() - t_start:.2f} s")] + [("warning", w) for w in rep["warnings"]]
         stat_rows = [("angular error per point (kept)", rep["angular_error_deg"], "°"),
                      ("reprojection error, larger of the two images (kept)", rep["reprojection_error_px"], "px"),
                      ("parallax (kept)", rep["parallax_deg"], "°")]

@@ -137,6 +137,7 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
         colmap.write_binary(tmp / "sparse", model_dir, arrays["files"], points2D, points3D)
         timing["write"] = time.perf_counter() - t
         t = time.perf_counter()
+        timing["total"] = t - t_start   # so far; the final figure goes into report.json
         _html(tmp / "report.html", rep, rec, ang_in, rep_in, tr, rep_ours, obs, n_in, rep_mean)
         timing["report"] = time.perf_counter() - t
         timing["total"] = time.perf_counter() - t_start

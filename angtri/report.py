@@ -52,7 +52,7 @@ def write_json(path, report):
 
 # --- SVG plots --------------------------------------------------------------------
 
-_W, _H, _L, _R, _T, _B = 520, 250, 58, 14, 28, 42   # size and margins (px)
+_W, _H, _L, _R, _T, _B = 520, 262, 58, 14, 28, 54   # size and margins (px)
 _COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd")
 
 
@@ -92,11 +92,11 @@ def _frame(title, xlabel, ylabel, xlim, ylim, body, note=None, xticks=None):
         if y0 <= v <= y1:
             out.append(f'<line x1="{_L - 4}" y1="{Y(v):.1f}" x2="{_L}" y2="{Y(v):.1f}" stroke="#666"/>'
                        f'<text x="{_L - 6}" y="{Y(v) + 4:.1f}" text-anchor="end">{_fmt_tick(v)}</text>')
-    out.append(f'<text x="{_L + pw / 2}" y="{_H - 8}" text-anchor="middle">{_esc(xlabel)}</text>')
+    out.append(f'<text x="{_L + pw / 2}" y="{_T + ph + 29}" text-anchor="middle">{_esc(xlabel)}</text>')
     out.append(f'<text transform="translate(13,{_T + ph / 2}) rotate(-90)" text-anchor="middle">{_esc(ylabel)}</text>')
     out.extend(body(X, Y))
     if note:
-        out.append(f'<text x="{_L + pw - 4}" y="{_T + ph + 30}" text-anchor="end" fill="#666" '
+        out.append(f'<text x="{_W - _R}" y="{_H - 6}" text-anchor="end" fill="#666" '
                    f'font-size="10">{_esc(note)}</text>')
     out.append("</svg>")
     return "".join(out)
