@@ -258,12 +258,13 @@ def _removed(stages):
 
 
 def _pose_warnings(stages, n_cand):
-    """A plainly wrong pose leaves few keypoints with any epipolar candidate
-    and few mutual matches that triangulate."""
+    """With the right pose most mutual matches (found within the epipolar
+    band of --epipolar-px) triangulate within 1 px (80-97% on the real
+    pairs measured); a wrong pose or camera leaves far fewer."""
     out = []
-    mutual, tri = stages["mutual"], stages["triangulated"]
+    mutual, tri = stages["distinct"], stages["triangulated"]
     has = int((n_cand > 0).sum())
-    if mutual >= 50 and tri < 0.2 * mutual:
+    if mutual >= 50 and tri < 0.5 * mutual:
         out.append(f"only {tri} of {mutual} mutual matches fit the pose and the discard rules: "
                    "is the pose (or the camera) right?")
     elif has and mutual < 0.01 * has:

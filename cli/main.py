@@ -321,6 +321,21 @@ def _quiet_warnings():
     warnings.simplefilter("ignore")
 
 
+def _compile_notice(args):
+    """Say so when numba's cache lacks angtri's kernels (`make install` fills
+    it; a plain `pip install` does not), instead of a bar that sits still."""
+    if getattr(args, "quiet", False):
+        return
+    import os
+    from pathlib import Path
+    import angtri
+    here = Path(angtri.__file__).resolve().parent
+    cache = Path(os.environ["NUMBA_CACHE_DIR"]) if os.environ.get("NUMBA_CACHE_DIR") else here / "__pycache__"
+    mods = ("_kernels", "tracks", "cameras", "colmap") + (("matching",) if args.command != "retriangulate" else ())
+    if not all(any(cache.rglob(f"{m}.*.nbi")) for m in mods):
+        print("angtri: compiling kernels (first run only, up to a minute)", file=sys.stderr)
+
+
 COMMANDS = {"retriangulate": "cmd_retriangulate", "pair": "cmd_pair",
             "evaluate": "cmd_evaluate", "triangulate": "cmd_triangulate"}
 
@@ -332,6 +347,7 @@ def main(argv=None):
         _quiet_warnings()
         import pycolmap  # noqa: F401  (angtri loaded zlib first; see angtri/__init__)
         _own_signals()
+        _compile_notice(args)
         globals()[COMMANDS[args.command]](args)
     except KeyboardInterrupt:
         print("angtri: interrupted", file=sys.stderr)

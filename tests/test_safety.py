@@ -346,3 +346,43 @@ def test_pose_file_values_are_checked(tmp_path):
 def test_python_dash_m_and_version():
     p = run("--version")
     assert p.returncode == 0 and p.stdout.startswith("angtri ")
+
+
+def test_pair_warns_when_the_pose_looks_wrong(tmp_path):
+    from angtri import synthetic
+    d = json.loads((FIXTURES / "pair_fisheye" / "pose.json").read_text())
+    fx = FIXTURES / "pair_fisheye"
+    args = [fx / "image0.jpg", fx / "image1.jpg", "-o"]
+    p = run("pair", *args, tmp_path / "right", "--pose", fx / "pose.json", "-q")
+    assert p.returncode == 0 and p.stderr == "", p.stderr
+    d["R"] = (np.array(d["R"]) @ synthetic.rotation([0.0, 0.06, 0.0])).tolist()   # 3.4 degrees off
+    pose = tmp_path / "wrong.json"
+    pose.write_text(json.dumps(d))
+    p = run("pair", *args, tmp_path / "wrong", "--pose", pose, "-q")
+    assert p.returncode == 0
+    assert p.stderr.startswith("angtri: warning:") and "pose" in p.stderr
+    assert json.loads((tmp_path / "wrong" / "report.json").read_text())["warnings"]
+
+
+def test_bit_flips_end_cleanly(tmp_path):
+    """Random bit flips in every binary file: a clean one-line error with
+    nothing written, or (a flip that leaves a valid model) a whole output."""
+    rng = np.random.default_rng(7)
+    src = _bin_model(tmp_path, "src")
+    for n in range(24):
+        d = tmp_path / f"flip{n}"
+        shutil.copytree(src, d)
+        f = d / ["cameras.bin", "images.bin", "points3D.bin", "frames.bin", "rigs.bin"][n % 5]
+        data = bytearray(f.read_bytes())
+        k = int(rng.integers(0, len(data)))
+        data[k] ^= 1 << int(rng.integers(0, 8))
+        f.write_bytes(bytes(data))
+        out = tmp_path / f"out{n}"
+        p = run("retriangulate", d, "-o", out, "-q", timeout=60)
+        assert p.returncode in (0, 1), (f.name, k, p.stderr)
+        if p.returncode:
+            lines = p.stderr.strip().splitlines()
+            assert len(lines) == 1 and lines[0].startswith("angtri: error:"), (f.name, k, p.stderr)
+            assert not out.exists()
+        else:
+            assert {"points.ply", "report.json", "report.html", "sparse"} <= {e.name for e in out.iterdir()}
