@@ -19,12 +19,14 @@ The matcher ("verified", the default) runs these stages, each counted:
 4. orientation/scale: keypoint 1's orientation and scale predicted from
    keypoint 0's through the local plane at the point (normal to ray 0); the
    residual, relative to the consensus of the 8 nearest matches, within
-   20 degrees and 0.35 octaves;
+   20 degrees and 0.35 octaves; then one match per pixel pair (SIFT gives
+   a keypoint one entry per dominant orientation);
 5. dense: a 9x9 patch warped by that plane, slid along the epipolar line
    (+-8 px) in the other image, NCC over the window and its four halves,
    both ways: in no profile may a shift beyond 1 px beat the best within
    1 px by more than half a standard error (Fisher's z), so a clear peak
    elsewhere rejects the match and a flat profile on weak texture does not;
+   in the pixels SIFT worked in (upsampled images upsampled here too);
 6. depth support: at least 4 of the 16 nearest survivors in image 0 at a
    depth within 2% of the point's own.
 The "fast" matcher stops after stage 2 (the behaviour of angtri 0.1).
@@ -446,9 +448,16 @@ def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, margin):
 
 
 def dense_check(f0, f1, xy0, xy1, J, e0, e1, radius=4, reach=8, tol_px=1.0, margin=0.5):
-    """Left-right dense check of `_dense_check`, image 0 -> 1 and back."""
+    """Left-right dense check of `_dense_check`, image 0 -> 1 and back, at
+    the resolution SIFT ran at (images it upsampled are upsampled here too,
+    the window and the search range then in those pixels)."""
     g0 = np.ascontiguousarray(f0.gray, dtype=np.float32)
     g1 = np.ascontiguousarray(f1.gray, dtype=np.float32)
+    if f0.upsampled and f1.upsampled:
+        import cv2
+        g0 = cv2.resize(g0, (2 * g0.shape[1], 2 * g0.shape[0]), interpolation=cv2.INTER_LINEAR)
+        g1 = cv2.resize(g1, (2 * g1.shape[1], 2 * g1.shape[0]), interpolation=cv2.INTER_LINEAR)
+        xy0, xy1 = 2 * xy0, 2 * xy1
     Jinv = np.linalg.inv(np.where(np.isfinite(J), J, 0) + 1e-12 * np.eye(2))
     fwd = _dense_check(g0, g1, np.ascontiguousarray(xy0), np.ascontiguousarray(xy1),
                        np.ascontiguousarray(e1), np.ascontiguousarray(J), radius, reach, tol_px, margin)
@@ -471,6 +480,13 @@ def depth_support(xy, depth, k=16, need=4, rel=0.02):
 
 
 # --- the matcher ------------------------------------------------------------------------
+
+def _first_of_each(xy0, xy1):
+    """Rows holding the first match of each distinct pixel pair, in order."""
+    if not len(xy0):
+        return np.empty(0, np.int64)
+    _, first = np.unique(np.round(np.column_stack([xy0, xy1]), 2), axis=0, return_index=True)
+    return np.sort(first)
 
 @dataclass
 class PairMatches:
@@ -506,12 +522,6 @@ def match(f0: Features, f1: Features, cam0, cam1, R, t, method="l1", max_error=m
     i0, i1, n_cand = epipolar_match(r0, r1, f0.desc, f1.desc, R, t, tol, ratio, f0.binary)
     stages = {"keypoints": [len(f0), len(f1)], "candidates": int((n_cand > 0).sum()),
               "mutual": len(i0)}
-    # SIFT gives a keypoint one entry per dominant orientation: the same
-    # pixel pair matched twice is one point, counted once.
-    _, first = np.unique(np.round(np.column_stack([f0.xy[i0], f1.xy[i1]]), 2), axis=0, return_index=True)
-    first = np.sort(first)
-    i0, i1 = i0[first], i1[first]
-    stages["distinct"] = len(i0)
     res = triangulate(r0[i0], r1[i1], R, t, method, max_error=max_error, min_parallax=min_parallax)
     from .report import discarded
     disc = discarded(res.status)
@@ -532,14 +542,26 @@ def match(f0: Features, f1: Features, cam0, cam1, R, t, method="l1", max_error=m
             good = np.ones(len(k), bool)
         keep[k[~good]] = False
         stages["orientation_scale"] = int(keep.sum())
-        k2 = good.nonzero()[0]
-        dense = dense_check(f0, f1, f0.xy[i0[k[k2]]], f1.xy[i1[k[k2]]], J[k2], e0[k2], e1[k2])
-        keep[k[k2[~dense]]] = False
+        # SIFT gives a keypoint one entry per dominant orientation: a pixel
+        # pair that matched with more than one (and agreed in orientation)
+        # is one point, counted once.
+        g = np.flatnonzero(good)
+        g = g[_first_of_each(f0.xy[i0[k[g]]], f1.xy[i1[k[g]]])]
+        keep[k] = False
+        keep[k[g]] = True
+        stages["distinct"] = int(keep.sum())
+        dense = dense_check(f0, f1, f0.xy[i0[k[g]]], f1.xy[i1[k[g]]], J[g], e0[g], e1[g])
+        keep[k[g[~dense]]] = False
         stages["dense"] = int(keep.sum())
         k3 = np.flatnonzero(keep)
         sup = depth_support(f0.xy[i0[k3]], np.linalg.norm(X0[k3], axis=1))
         keep[k3[~sup]] = False
         stages["depth_support"] = int(keep.sum())
+    elif keep.any():
+        k = np.flatnonzero(keep)
+        keep[k] = False
+        keep[k[_first_of_each(f0.xy[i0[k]], f1.xy[i1[k]])]] = True
+        stages["distinct"] = int(keep.sum())
     idx = np.flatnonzero(keep)
     from .twoview import Triangulation
     kept = Triangulation(res.points[idx], res.status[idx], res.errors[idx], res.parallax[idx])
