@@ -28,7 +28,7 @@ _LAZY = {"METHODS": "twoview", "Status": "twoview", "Triangulation": "twoview",
          "relative_pose": "twoview", "triangulate": "twoview",
          "triangulate_world": "twoview", "retriangulate": "tracks",
          "Retriangulation": "tracks", "cam_rays": "cameras", "project": "cameras",
-         "to_reconstruction": "colmap"}
+         "to_reconstruction": "colmap", "triangulate_images": "multiview"}
 __all__ = sorted(_LAZY) + ["__version__"]
 
 

@@ -209,13 +209,42 @@ def _items(progress, desc, seq):
     return progress(desc, seq) if progress else seq
 
 
-def triangulate_images(rec, images, image_ids, pairs, method="l1", max_error=math.radians(2.0),
+def triangulate_images(rec, images, pairs=None, method="l1", max_error=math.radians(2.0),
+                       min_parallax=math.radians(1.5), min_track_length=2, **options) -> Triangulated:
+    """Match and triangulate the posed images of a `pycolmap.Reconstruction`
+    (its points3D are ignored): the Python form of `angtri triangulate`.
+
+    images: the image folder (COLMAP names under it) or a callable
+    image_id -> BGR uint8 image; pairs: None (chosen as the command does) or
+    (name0, name1) pairs; angles in radians. options: features,
+    max_features, epipolar_px, ratio, matcher, max_pairs, refine, progress.
+    """
+    ids = _posed_images(rec, "the reconstruction")
+    if not callable(images):
+        paths = _check_images(rec, ids, images)
+        cams = {i: rec.cameras[rec.images[i].camera_id] for i in ids}
+        images = (lambda folder: (lambda i: _load(paths[i], cams[i])))(images)
+    names = [rec.images[i].name for i in ids]
+    if pairs is None:
+        from .cameras import pose_arrays
+        idx, _ = select_pairs([rec.cameras[rec.images[i].camera_id] for i in ids],
+                              [pose_arrays(rec.images[i].cam_from_world()) for i in ids])
+    else:
+        pos = {n: k for k, n in enumerate(names)}
+        unknown = [n for pr in pairs for n in pr if n not in pos]
+        if unknown:
+            raise ModelError(f"{unknown[0]!r} is not a posed image of the reconstruction")
+        idx = sorted({(min(pos[a], pos[b]), max(pos[a], pos[b])) for a, b in pairs if a != b})
+    return _triangulate(rec, images, ids, idx, method, max_error, min_parallax, min_track_length, **options)
+
+
+def _triangulate(rec, images, image_ids, pairs, method="l1", max_error=math.radians(2.0),
                        min_parallax=math.radians(1.5), min_track_length=2, features="sift",
                        max_features=None, epipolar_px=2.0, ratio=None, matcher="verified",
                        max_pairs=10, refine=True, progress=None) -> Triangulated:
     """Features, matches, tracks and points for the posed images `image_ids`
-    of `rec` ({image_id: BGR image} from `images`, a callable). pairs: index
-    pairs into image_ids. `progress(desc, iterable)` wraps long loops."""
+    of `rec` (BGR images from `images`, a callable). pairs: index pairs into
+    image_ids. `progress(desc, iterable)` wraps long loops."""
     from . import matching
     from .cameras import observations, pixel_metric, pose_arrays
     from .tracks import retriangulate_tracks
@@ -341,10 +370,10 @@ def run_triangulate(model_dir, images, output, pairs=None, method="l1", max_erro
         pair_idx, how = select_pairs(cams, [pose_arrays(rec.images[i].cam_from_world()) for i in ids])
     images_of = {i: c for i, c in zip(ids, cams)}
     rad = lambda d: None if d is None else math.radians(d)  # noqa: E731
-    res = triangulate_images(rec, lambda i: _load(paths[i], images_of[i]), ids, pair_idx, method,
-                             rad(max_error_deg), rad(min_parallax_deg), min_track_length, features,
-                             max_features, epipolar_px, ratio, matcher, max_pairs, refine,
-                             None if progress is None else (lambda d, s: step(d, s)))
+    res = _triangulate(rec, lambda i: _load(paths[i], images_of[i]), ids, pair_idx, method,
+                       rad(max_error_deg), rad(min_parallax_deg), min_track_length, features,
+                       max_features, epipolar_px, ratio, matcher, max_pairs, refine,
+                       None if progress is None else (lambda d, s: step(d, s)))
     timing = dict(res.timing_s)
     if not len(res.points):
         raise ModelError(f"no point survived: {sum(len(f) for f in res.features.values())} keypoints, "

@@ -67,6 +67,9 @@ def _as_pose(R, t, n):
         raise ValueError(f"t must have shape (3,) or ({n}, 3), got {t.shape}")
     if np.any(np.einsum("ij,ij->i", t, t) == 0.0):
         raise ValueError("|t| = 0: two views with the same centre cannot triangulate")
+    ortho = np.abs(np.einsum("nki,nkj->nij", R, R) - np.eye(3)).max(axis=(1, 2))
+    if not (np.all(ortho <= 1e-6) and np.all(np.linalg.det(R) > 0)):
+        raise ValueError("R is not a rotation (orthonormal with det +1, within 1e-6)")
     return R, t
 
 
@@ -96,9 +99,10 @@ def triangulate(rays0, rays1, R, t, method="l1", *, max_error=None,
     if len(f1) != n:
         raise ValueError(f"rays0 and rays1 differ in length: {n} != {len(f1)}")
     R, t = _as_pose(R, t, n)
-    if np.isnan(max_error if max_error is not None else 0.0) or np.isnan(
-            min_parallax if min_parallax is not None else 0.0):
-        raise ValueError("thresholds must be numbers or None, not NaN")
+    for name, v in (("max_error", max_error), ("min_parallax", min_parallax)):
+        if v is not None and not (0 <= v <= np.pi / 2):
+            raise ValueError(f"{name} is in radians, between 0 and pi/2 (got {v!r}; "
+                             "degrees passed by mistake?)")
     # Disabled rules: an error can never exceed pi, a parallax never be below 0.
     th = _cos_sin(max_error, np.pi) + _cos_sin(min_parallax, 0.0)
     out = Triangulation(np.empty((n, 3)), np.empty(n, np.int8),

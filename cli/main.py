@@ -22,8 +22,8 @@ def _number(s):
 
 def _positive_deg(s):
     v = _number(s)
-    if not (0 <= v <= 180):
-        raise argparse.ArgumentTypeError("must be between 0 and 180 degrees")
+    if not (0 <= v <= 90):
+        raise argparse.ArgumentTypeError("must be between 0 and 90 degrees")
     return v
 
 

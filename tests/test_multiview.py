@@ -181,3 +181,24 @@ def test_bad_input_fails_cleanly(tmp_path):
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("angtri: error:"), (name, p.stderr)
         assert not out.exists(), name
+
+
+def test_python_api_matches_the_command(tmp_path):
+    import angtri
+    fx = FIXTURES / "multiview_fisheye"
+    rec = pycolmap.Reconstruction(str(fx / "model"))
+    res = angtri.triangulate_images(rec, fx / "images", pairs=[("view0.jpg", "view1.jpg")])
+    assert len(res.points) >= 1000 and res.pairs == [(0, 1)]
+    assert set(np.unique(res.image_ids)) <= {1, 2}
+    p = run(fx / "model", "--images", fx / "images", "-o", tmp_path / "o", "-q",
+            "--pairs", _pairs_file(tmp_path, "view0.jpg view1.jpg"))
+    assert p.returncode == 0, p.stderr
+    got = pycolmap.Reconstruction(str(tmp_path / "o" / "sparse"))
+    X = np.array([q.xyz for q in got.points3D.values()])
+    np.testing.assert_allclose(np.sort(X[:, 0]), np.sort(res.points[:, 0]), atol=1e-9)
+
+
+def _pairs_file(tmp_path, text):
+    f = tmp_path / "pairs.txt"
+    f.write_text(text + "\n")
+    return f

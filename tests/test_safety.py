@@ -386,3 +386,33 @@ def test_bit_flips_end_cleanly(tmp_path):
             assert not out.exists()
         else:
             assert {"points.ply", "report.json", "report.html", "sparse"} <= {e.name for e in out.iterdir()}
+
+
+def test_library_warnings_stay_off_stderr(tmp_path):
+    """A truncated JPEG (libjpeg: "Premature end of JPEG file") and a pose
+    with a huge translation (numpy overflow warnings) give no warning lines."""
+    fx = FIXTURES / "pair_fisheye"
+    data = (fx / "image1.jpg").read_bytes()
+    cut = tmp_path / "image1.jpg"
+    cut.write_bytes(data[: int(len(data) * 0.9)])
+    p = run("pair", fx / "image0.jpg", cut, "--pose", fx / "pose.json", "-o", tmp_path / "o1", "-q")
+    assert "JPEG" not in p.stderr and "Warning" not in p.stderr, p.stderr
+    assert p.returncode == 0 or len(p.stderr.strip().splitlines()) == 1
+    d = json.loads((fx / "pose.json").read_text())
+    d["t"] = [1e300, 0.0, 0.0]
+    pose = tmp_path / "pose.json"
+    pose.write_text(json.dumps(d))
+    p = run("pair", fx / "image0.jpg", fx / "image1.jpg", "--pose", pose, "-o", tmp_path / "o2", "-q")
+    assert "Warning" not in p.stderr and len(p.stderr.strip().splitlines()) <= 1, p.stderr
+
+
+def test_readme_api_example_runs(tmp_path):
+    from conftest import ROOT
+    text = (ROOT / "README.md").read_text()
+    start = text.index("```python", text.index("## Python API")) + len("```python")
+    code = text[start:text.index("```", start)]
+    code = code.replace('pycolmap.Reconstruction("sparse/0")',
+                        f'pycolmap.Reconstruction({str(FIXTURES / "pinhole_model")!r})')
+    code += "\nassert res.valid.all() and new.num_points3D() == len(out.point_ids) > 0\nprint('ok')\n"
+    p = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0 and "ok" in p.stdout, p.stderr[-800:]

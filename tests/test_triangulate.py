@@ -203,6 +203,15 @@ def test_bad_arguments_raise():
         angtri.triangulate(np.ones((3, 3)), f, np.eye(3), np.ones(3))
     empty = angtri.triangulate(np.empty((0, 3)), np.empty((0, 3)), np.eye(3), np.ones(3))
     assert len(empty) == 0
+    with pytest.raises(ValueError, match="rotation"):     # not orthonormal
+        angtri.triangulate(f, f, np.diag([1.0, 1.0, 1.001]), np.ones(3))
+    with pytest.raises(ValueError, match="rotation"):     # a reflection
+        angtri.triangulate(f, f, np.diag([1.0, 1.0, -1.0]), np.ones(3))
+    with pytest.raises(ValueError, match="rotation"):     # one bad matrix among per-point poses
+        angtri.triangulate(f, f, np.stack([np.eye(3), 2 * np.eye(3)]), np.ones(3))
+    for kw in ({"max_error": 2.0}, {"min_parallax": 1.6}, {"max_error": float("nan")}):
+        with pytest.raises(ValueError, match="radians"):   # degrees passed by mistake
+            angtri.triangulate(f, f, np.eye(3), np.ones(3), **kw)
 
 
 def test_per_point_poses_equal_one_call_per_pose():
