@@ -1,5 +1,4 @@
 """Read, validate and write COLMAP models (binary and text)."""
-import os
 import struct
 from pathlib import Path
 

@@ -223,7 +223,7 @@ def triangulate_images(rec, images, pairs=None, method="l1", max_error=math.radi
     if not callable(images):
         paths = _check_images(rec, ids, images)
         cams = {i: rec.cameras[rec.images[i].camera_id] for i in ids}
-        images = (lambda folder: (lambda i: _load(paths[i], cams[i])))(images)
+        images = lambda i: _load(paths[i], cams[i])  # noqa: E731
     names = [rec.images[i].name for i in ids]
     if pairs is None:
         from .cameras import pose_arrays
@@ -239,9 +239,9 @@ def triangulate_images(rec, images, pairs=None, method="l1", max_error=math.radi
 
 
 def _triangulate(rec, images, image_ids, pairs, method="l1", max_error=math.radians(2.0),
-                       min_parallax=math.radians(1.5), min_track_length=2, features="sift",
-                       max_features=None, epipolar_px=2.0, ratio=None, matcher="verified",
-                       max_pairs=10, refine=True, progress=None) -> Triangulated:
+                 min_parallax=math.radians(1.5), min_track_length=2, features="sift",
+                 max_features=None, epipolar_px=2.0, ratio=None, matcher="verified",
+                 max_pairs=10, refine=True, progress=None) -> Triangulated:
     """Features, matches, tracks and points for the posed images `image_ids`
     of `rec` (BGR images from `images`, a callable). pairs: index pairs into
     image_ids. `progress(desc, iterable)` wraps long loops."""
@@ -253,7 +253,7 @@ def _triangulate(rec, images, image_ids, pairs, method="l1", max_error=math.radi
     cams = [rec.cameras[rec.images[i].camera_id] for i in image_ids]
     poses = [pose_arrays(rec.images[i].cam_from_world()) for i in image_ids]
     feats = {}
-    for k, iid in enumerate(_items(progress, "features", list(image_ids))):
+    for iid in _items(progress, "features", list(image_ids)):
         feats[iid] = matching.features(images(iid), features, max_features)
     timing["features"] = time.perf_counter() - t0
 
@@ -368,9 +368,9 @@ def run_triangulate(model_dir, images, output, pairs=None, method="l1", max_erro
     else:
         from .cameras import pose_arrays
         pair_idx, how = select_pairs(cams, [pose_arrays(rec.images[i].cam_from_world()) for i in ids])
-    images_of = {i: c for i, c in zip(ids, cams)}
+    cam_of = dict(zip(ids, cams))
     rad = lambda d: None if d is None else math.radians(d)  # noqa: E731
-    res = _triangulate(rec, lambda i: _load(paths[i], images_of[i]), ids, pair_idx, method,
+    res = _triangulate(rec, lambda i: _load(paths[i], cam_of[i]), ids, pair_idx, method,
                        rad(max_error_deg), rad(min_parallax_deg), min_track_length, features,
                        max_features, epipolar_px, ratio, matcher, max_pairs, refine,
                        None if progress is None else (lambda d, s: step(d, s)))

@@ -149,16 +149,20 @@ def model_points(files, obs, inlier, kept, points, colours, errors):
     """(points2D, points3D) for `colmap.write_binary`: the kept tracks with
     their inlier observations, ids kept; each image's points2D as read, the
     point3D ids of observations no longer in a track cleared."""
-    rows = inlier & np.isin(obs.row_track, kept)
-    pid = obs.point_ids[obs.row_track[rows]]
+    is_kept = np.zeros(len(obs.ptr) - 1, bool)
+    is_kept[kept] = True
+    track = obs.row_track
+    rows = inlier & is_kept[track]
+    track, img, p2d = track[rows], obs.image_ids[rows], obs.point2D_idx[rows]
+    pid = obs.point_ids[track]
     points2D = {}
     for iid, (_, _, _, _, xy, _) in files["images"].items():
         points2D[iid] = (xy, np.full(len(xy), colmap.INVALID_POINT3D, np.uint64))
-    for iid, r in colmap.group(obs.image_ids[rows]):
-        points2D[iid][1][obs.point2D_idx[rows][r]] = pid[r]
-    n_in = np.bincount(obs.row_track[rows], minlength=len(obs.ptr) - 1)[kept]
+    for iid, r in colmap.group(img):
+        points2D[iid][1][p2d[r]] = pid[r]
+    n_in = np.bincount(track, minlength=len(obs.ptr) - 1)[kept]
     ptr = np.concatenate([[0], np.cumsum(n_in)]).astype(np.int64)
-    el = np.column_stack([obs.image_ids[rows], obs.point2D_idx[rows]]).astype(np.uint32)
+    el = np.column_stack([img, p2d]).astype(np.uint32)
     return points2D, (obs.point_ids[kept], points[kept], colours[kept], errors[kept], ptr, el)
 
 

@@ -33,7 +33,7 @@ def run_pair(img0, img1, pose, out, extra):
 
 
 def ply_fields(path, names):
-    import trimesh  # noqa: F401  (reads PLY vertex properties)
+
     from trimesh.exchange.ply import load_ply
     with open(path, "rb") as f:
         d = load_ply(f)

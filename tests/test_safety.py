@@ -1,7 +1,6 @@
 """Nothing of a user's is ever deleted; signals, damaged models and odd
 inputs end with one line, the documented exit code and nothing written."""
 import json
-import os
 import shutil
 import signal
 import struct
