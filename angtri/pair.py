@@ -262,7 +262,7 @@ def _pose_warnings(stages, n_cand):
     band of --epipolar-px) triangulate within 1 px (80-97% on the real
     pairs measured); a wrong pose or camera leaves far fewer."""
     out = []
-    mutual, tri = stages["distinct"], stages["triangulated"]
+    mutual, tri = stages["mutual"], stages["triangulated"]
     has = int((n_cand > 0).sum())
     if mutual >= 50 and tri < 0.5 * mutual:
         out.append(f"only {tri} of {mutual} mutual matches fit the pose and the discard rules: "

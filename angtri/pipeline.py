@@ -62,8 +62,9 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
                       max_pairs=10, refine=True, images=None, overwrite=False, progress=None):
     """Read MODEL_DIR, retriangulate, write points.ply, sparse/, report.json
     and report.html into `output` (all or nothing). Returns the report dict.
-    `progress(stage)` is called as each stage starts."""
-    step = progress or (lambda stage: None)
+    `progress(stage)` is called as each stage starts, and `progress(stage,
+    detail)` within a long one."""
+    step = progress or (lambda stage, detail=None: None)
     t_start = time.perf_counter()
     timing = {}
     t = time.perf_counter()
@@ -78,7 +79,8 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     step("triangulating")
     rad = lambda d: None if d is None else math.radians(d)  # noqa: E731
     res = retriangulate(rec, method, rad(max_error_deg), rad(min_parallax_deg), refine, max_pairs,
-                        observations=observations(rec, arrays))
+                        observations=observations(rec, arrays),
+                        progress=lambda done, total: step("triangulating", f"{done:,}/{total:,} tracks"))
     timing["retriangulate"] = time.perf_counter() - t
     timing.update({f"retriangulate.{k}": v for k, v in res.tracks.timing_s.items()})
     obs, tr = res.observations, res.tracks

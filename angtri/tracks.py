@@ -264,19 +264,48 @@ def _add_rows(X, centres, b):
             X[h, i] += centres[b[h], i]
 
 
-def _hypotheses(obs: Observations, max_pairs: int):
-    L = obs.track_lengths
+def _hypotheses(obs: Observations, max_pairs: int, k0=0, k1=None):
+    """Pair hypotheses (rows a, b; track index from k0; CSR offsets) of
+    tracks k0:k1."""
+    ptr = obs.ptr[k0:(len(obs.ptr) - 1 if k1 is None else k1) + 1]
+    L = np.diff(ptr)
     caps = np.minimum(L * (L - 1) // 2, max_pairs)
     offsets = np.concatenate([[0], np.cumsum(caps)]).astype(np.int64)
     h = int(offsets[-1])
     a, b, track = np.empty(h, np.int64), np.empty(h, np.int64), np.empty(h, np.int64)
-    _select_pairs(obs.ptr, obs.dirs, max_pairs, offsets, a, b, track)
+    _select_pairs(ptr, obs.dirs, max_pairs, offsets, a, b, track)
     return a, b, track, offsets
+
+
+def _triangulate_pairs(obs, a, b, method, max_error, min_parallax):
+    """World points, status and parallax of the hypotheses (a, b).
+
+    Each hypothesis in world-aligned frames at its two centres: x1 = x0 +
+    (c_a - c_b), so no per-pair rotation (angles do not depend on the frame).
+    Two observations from one centre (same image, or a rig's coincident
+    cameras) cannot triangulate: such hypotheses are degenerate, not errors."""
+    f0, f1, t, usable = _pair_inputs(a, b, obs.dirs, obs.centres)
+    if usable.all():
+        res = triangulate(f0, f1, np.eye(3), t, method,
+                          max_error=max_error, min_parallax=min_parallax)
+        X, status, par = res.points, res.status, res.parallax
+    else:
+        u = np.flatnonzero(usable)
+        res = triangulate(f0[u], f1[u], np.eye(3), t[u], method,
+                          max_error=max_error, min_parallax=min_parallax)
+        status = np.full(len(a), Status.DEGENERATE, np.int8)
+        X, par = np.full((len(a), 3), np.nan), np.full(len(a), np.nan)
+        X[u], status[u], par[u] = res.points, res.status, res.parallax
+    _add_rows(X, obs.centres, b)   # camera b's world-aligned frame -> world
+    return X, status, par
+
+
+HYPOTHESES_PER_CHUNK = 2_000_000   # bounds the memory of the pairwise stage
 
 
 def retriangulate_tracks(obs: Observations, method="l1", max_error=math.radians(2.0),
                          min_parallax=math.radians(1.5), max_pairs=10,
-                         refine=True, metric=None) -> TrackResult:
+                         refine=True, metric=None, progress=None) -> TrackResult:
     """Retriangulate every track of `obs` from its best two-view hypothesis.
 
     - Hypotheses: up to `max_pairs` pairs per track, widest parallax first
@@ -296,46 +325,39 @@ def retriangulate_tracks(obs: Observations, method="l1", max_error=math.radians(
       3 IRLS steps (it converges to ~1e-9 relative in 3 on our benchmarks).
       The refined point is kept only if that cost does not grow and no
       inlier leaves the error threshold.
+    `progress(done, total)` is called after each chunk of tracks.
     """
     import time
-    timing = {}
-    t0 = time.perf_counter()
+    timing = {"pairs": 0.0, "triangulate": 0.0, "score": 0.0}
     T = len(obs.ptr) - 1
-    a, b, track, offsets = _hypotheses(obs, int(max_pairs))
-    # Each hypothesis in world-aligned frames at its two centres: x1 = x0 +
-    # (c_a - c_b), so no per-pair rotation (angles do not depend on the frame).
-    # Two observations from one centre (same image, or a rig's coincident
-    # cameras) cannot triangulate: such hypotheses are degenerate, not errors.
-    f0, f1, t, usable = _pair_inputs(a, b, obs.dirs, obs.centres)
-    timing["pairs"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    if usable.all():
-        res = triangulate(f0, f1, np.eye(3), t, method,
-                          max_error=max_error, min_parallax=min_parallax)
-        X, status, par = res.points, res.status, res.parallax
-    else:
-        u = np.flatnonzero(usable)
-        res = triangulate(f0[u], f1[u], np.eye(3), t[u], method,
-                          max_error=max_error, min_parallax=min_parallax)
-        status = np.full(len(a), Status.DEGENERATE, np.int8)
-        X, par = np.full((len(a), 3), np.nan), np.full(len(a), np.nan)
-        X[u], status[u], par[u] = res.points, res.status, res.parallax
-    _add_rows(X, obs.centres, b)   # camera b's world-aligned frame -> world
-    timing["triangulate"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
     eps = math.pi / 2 if max_error is None else float(max_error)
-    win, reasons = np.empty(T, np.int64), np.empty(T, np.int8)
-    _best(X, status, offsets, obs.ptr, obs.dirs, obs.centres, eps, _NORMS[method], win, reasons)
-    kept = win >= 0
-    points = np.full((T, 3), np.nan)
-    points[kept] = X[win[kept]]
-    parallax = np.full(T, np.nan)
-    parallax[kept] = par[win[kept]]
+    kept, reasons = np.zeros(T, np.bool_), np.empty(T, np.int8)
+    points, parallax = np.full((T, 3), np.nan), np.full(T, np.nan)
+    # Tracks in chunks: the hypotheses of one chunk at a time in memory.
+    step = max(1024, HYPOTHESES_PER_CHUNK // max(int(max_pairs), 1))
+    for k0 in range(0, T, step):
+        k1 = min(T, k0 + step)
+        t0 = time.perf_counter()
+        a, b, _, offsets = _hypotheses(obs, int(max_pairs), k0, k1)
+        timing["pairs"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        X, status, par = _triangulate_pairs(obs, a, b, method, max_error, min_parallax)
+        timing["triangulate"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        win = np.empty(k1 - k0, np.int64)
+        _best(X, status, offsets, obs.ptr[k0:k1 + 1], obs.dirs, obs.centres, eps, _NORMS[method],
+              win, reasons[k0:k1])
+        ok = win >= 0
+        kept[k0:k1] = ok
+        points[k0:k1][ok] = X[win[ok]]
+        parallax[k0:k1][ok] = par[win[ok]]
+        timing["score"] += time.perf_counter() - t0
+        if progress is not None:
+            progress(k1, T)
+    t0 = time.perf_counter()
     errors = track_errors(np.nan_to_num(points), obs)
     inlier = kept[obs.row_track] & (errors <= eps)
-    timing["score"] = time.perf_counter() - t0
+    timing["score"] += time.perf_counter() - t0
 
     pairwise = points.copy()
     if refine:
@@ -370,7 +392,7 @@ class Retriangulation:
 
 def retriangulate(reconstruction, method="l1", max_error=math.radians(2.0),
                   min_parallax=math.radians(1.5), refine=True, max_pairs=10,
-                  observations=None) -> Retriangulation:
+                  observations=None, progress=None) -> Retriangulation:
     """Retriangulate every track of a `pycolmap.Reconstruction`.
 
     Angles in radians (defaults: COLMAP's 2 degree max error and 1.5 degree
@@ -380,7 +402,8 @@ def retriangulate(reconstruction, method="l1", max_error=math.radians(2.0),
     from .cameras import observations as _observations, pixel_metric
     obs = _observations(reconstruction) if observations is None else observations
     metric = pixel_metric(reconstruction, obs) if refine else None
-    res = retriangulate_tracks(obs, method, max_error, min_parallax, max_pairs, refine, metric)
+    res = retriangulate_tracks(obs, method, max_error, min_parallax, max_pairs, refine, metric,
+                               progress)
     k = np.flatnonzero(res.kept)
     row_track = obs.row_track
     n_in = np.bincount(row_track, res.inlier, minlength=len(res.kept))

@@ -169,14 +169,18 @@ def _progress(quiet, total):
         return None, lambda: None
     from tqdm import tqdm
     bar = tqdm(total=total, unit="stage", file=sys.stderr, leave=False, disable=None,
-               bar_format="{desc:<20} {bar} {n_fmt}/{total_fmt} [{elapsed}]")
+               bar_format="{desc:<20} {bar} {n_fmt}/{total_fmt} [{elapsed}] {postfix}")
 
     started = []
 
-    def step(stage):
+    def step(stage, detail=None):
+        if detail is not None:  # progress within the stage
+            bar.set_postfix_str(detail, refresh=True)
+            return
         if started:
             bar.update(1)
         started.append(stage)
+        bar.set_postfix_str("", refresh=False)
         bar.set_description_str(stage)
     return step, bar.close
 

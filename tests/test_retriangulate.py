@@ -226,3 +226,18 @@ def test_written_model_equals_pycolmaps_own(tmp_path):
             pa = [p.point3D_id if p.has_point3D() else -1 for p in ours.images[iid].points2D]
             pb = [p.point3D_id if p.has_point3D() else -1 for p in ref.images[iid].points2D]
             assert pa == pb
+
+
+def test_tracks_in_chunks_equal_one_pass(monkeypatch):
+    """The pairwise stage runs over chunks of tracks to bound its memory;
+    the chunk size must not change any result."""
+    from angtri import tracks
+    rec, _ = angtri.synthetic.strip_model(5000, 40, seed=3)
+    obs = observations(rec)
+    whole = tracks.retriangulate_tracks(obs)
+    seen = []
+    monkeypatch.setattr(tracks, "HYPOTHESES_PER_CHUNK", 10)   # chunks of 1024 tracks
+    parts = tracks.retriangulate_tracks(obs, progress=lambda done, total: seen.append(done))
+    assert seen == sorted(seen) and seen[-1] == len(obs.ptr) - 1 and len(seen) >= 4
+    for f in ("kept", "points", "inlier", "errors", "parallax", "reasons"):
+        np.testing.assert_array_equal(getattr(whole, f), getattr(parts, f))
