@@ -10,8 +10,9 @@ The matcher ("verified", the default) runs these stages, each counted:
    `tol` makes coplanar with the baseline (the paper's L1 correction, Lemma 2:
    |[t, m0, m1]| <= sin(tol) max(|t x m0|, |t x m1|) for unit t, m0 = R f0,
    m1 = f1) and that meet in front of both cameras (or are near-parallel);
-   searched in buckets of epipolar-plane angle, which gives exactly the
-   brute-force candidates;
+   searched in tiers of distance to the epipole, each sorted by epipolar-
+   plane angle and visited within a window that holds every candidate, so
+   exactly the brute-force candidates;
 2. mutual: the best candidate by descriptor in both directions, with a
    ratio test against the second-best candidate as a safety net;
 3. triangulated: the method and the discard rules, and a reprojection error
@@ -29,7 +30,8 @@ The matcher ("verified", the default) runs these stages, each counted:
    in the pixels SIFT worked in (upsampled images upsampled here too);
 6. depth support: at least 4 of the 16 nearest survivors in image 0 at a
    depth within 2% of the point's own.
-The "fast" matcher stops after stage 2 (the behaviour of angtri 0.1).
+The "fast" matcher stops after stage 2 and keeps one match per pixel pair
+(angtri 0.1's behaviour, with the ratio 0.7).
 """
 import math
 from dataclasses import dataclass, field
