@@ -415,3 +415,40 @@ def test_readme_api_example_runs(tmp_path):
     code += "\nassert res.valid.all() and new.num_points3D() == len(out.point_ids) > 0\nprint('ok')\n"
     p = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0 and "ok" in p.stdout, p.stderr[-800:]
+
+
+def test_extreme_ids_in_a_binary_model(tmp_path):
+    """Image id 2^31 + 5 (an IndexError before) and point ids 2^63 + 1 and
+    2^64 - 3 (a TypeError before), in a binary model written by angtri's
+    writer: read, retriangulated, written back exactly."""
+    from angtri import colmap
+    src = FIXTURES / "pinhole_model"
+    files = colmap.read_files(src)
+    first, big_img = sorted(files["images"])[0], 2**31 + 5
+    ids, xyz, rgb, ptr, el = files["points3D"]
+    new_ids = ids.copy()
+    new_ids[:2] = [2**63 + 1, 2**64 - 3]
+    idmap = dict(zip(ids.tolist(), new_ids.tolist()))
+    el = el.copy()
+    el[el[:, 0] == first, 0] = big_img
+    images, points2D = {}, {}
+    for iid, (q, t, cid, name, xy, p3d) in files["images"].items():
+        p = np.array([idmap.get(int(v), int(v)) for v in p3d], dtype=np.uint64)
+        k = big_img if iid == first else iid
+        images[k], points2D[k] = (q, t, cid, name, xy, p), (xy, p)
+    model = tmp_path / "m"
+    model.mkdir()
+    colmap.write_binary(model, src, dict(files, images=images), points2D,
+                        (new_ids, xyz, rgb, np.zeros(len(ids)), ptr, el))
+    for f in ("rigs.bin", "frames.bin"):   # a legacy model: poses in images.bin only
+        (model / f).unlink()
+    out = tmp_path / "out"
+    p = run("retriangulate", model, "-o", out, "-q")
+    assert p.returncode == 0, p.stderr
+    got = pycolmap.Reconstruction(str(out / "sparse"))
+    assert big_img in got.images and {2**63 + 1, 2**64 - 3} <= set(got.point3D_ids())
+    from trimesh.exchange.ply import load_ply
+    with open(out / "points.ply", "rb") as f:
+        v = load_ply(f)["metadata"]["_ply_raw"]["vertex"]["data"]
+    full = (v["point3D_id_hi"].astype(np.uint64) << np.uint64(32)) | v["point3D_id_lo"].astype(np.uint64)
+    assert {2**63 + 1, 2**64 - 3} <= set(int(i) for i in full)
