@@ -202,3 +202,23 @@ def _pairs_file(tmp_path, text):
     f = tmp_path / "pairs.txt"
     f.write_text(text + "\n")
     return f
+
+
+def test_pairs_from_poses_beyond_twenty_images():
+    """30 cameras along a line, all looking ahead: every image gets partners
+    (at most PAIRS_PER_IMAGE of its own choosing), its neighbours among them,
+    and cameras looking away from each other are never paired."""
+    from angtri.multiview import PAIRS_PER_IMAGE, select_pairs
+    cam = pycolmap.Camera.create_from_model_name(1, "PINHOLE", 500.0, 640, 480)
+    poses = [synthetic.look_at(np.array([0.3 * k, 0, 0]), (0.3 * k, 0, 10)) for k in range(30)]
+    poses.append(synthetic.look_at(np.array([4.5, 0, 0]), (4.5, 0, -10)))   # faces the other way
+    pairs, how = select_pairs([cam] * len(poses), poses)
+    assert "view overlap" in how
+    partners = {i: set() for i in range(len(poses))}
+    for a, b in pairs:
+        partners[a].add(b)
+        partners[b].add(a)
+    for k in range(30):
+        assert {k - 1, k + 1} & set(range(30)) <= partners[k]
+    assert not partners[30]
+    assert len(pairs) <= 30 * PAIRS_PER_IMAGE
