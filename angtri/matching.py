@@ -13,8 +13,8 @@ The matcher ("verified", the default) runs these stages, each counted:
    searched in tiers of distance to the epipole, each sorted by epipolar-
    plane angle and visited within a window that holds every candidate, so
    exactly the brute-force candidates;
-2. mutual: the best candidate by descriptor in both directions, with a
-   ratio test against the second-best candidate as a safety net;
+2. mutual: the best candidate by descriptor in both directions (no ratio
+   test by default: the stages below judge ambiguity better);
 3. triangulated: the method and the discard rules, and a reprojection error
    under `max_px` in both images;
 4. orientation/scale: keypoint 1's orientation and scale predicted from
@@ -513,11 +513,14 @@ def match(f0: Features, f1: Features, cam0, cam1, R, t, method="l1", max_error=m
           max_px=1.0) -> PairMatches:
     """Match two images' features with their known cameras and pose (x1 = R
     x0 + t) and triangulate; see the module docstring for the stages.
-    ratio: default 0.9 ("verified": a safety net) or 0.7 ("fast")."""
+    ratio: Lowe's ratio against the second-best candidate; default none
+    (1.0) with "verified", whose later stages judge ambiguity by geometry
+    and appearance (on the nine Middlebury scenes a ratio of 0.9 there cost
+    336 correct points to save 7 wrong ones), 0.7 with "fast"."""
     from .twoview import Status, triangulate
     if matcher not in MATCHERS:
         raise ValueError(f"unknown matcher {matcher!r}; choose from {', '.join(MATCHERS)}")
-    ratio = (0.9 if matcher == "verified" else 0.7) if ratio is None else ratio
+    ratio = (1.0 if matcher == "verified" else 0.7) if ratio is None else ratio
     R, t = np.asarray(R, float), np.asarray(t, float)
     tol = epipolar_px * 0.5 * (pixel_angle(cam0) + pixel_angle(cam1))
     r0, r1 = cam_rays(cam0, f0.xy), cam_rays(cam1, f1.xy)

@@ -88,8 +88,9 @@ def _matcher_options(p):
                    "be moved to meet the other's epipolar plane (default: 2)")
     p.add_argument("--ratio", type=_ratio, default=None, metavar="R",
                    help="Lowe's ratio test against the second-best epipolar candidate (default: "
-                   "0.9 with the verified matcher, a safety net; 0.7 with fast, stricter than "
-                   "Lowe's image-wide 0.8 because fewer keypoints compete)")
+                   "none with the verified matcher, whose later stages judge ambiguity by geometry "
+                   "and appearance; 0.7 with fast, stricter than Lowe's image-wide 0.8 because "
+                   "fewer keypoints compete)")
 
 
 def build_parser():
