@@ -25,8 +25,9 @@ def points(out):
     return {k: pcd.point[k].numpy() for k in ("positions", "colors", "error", "parallax", "u0", "v0")}
 
 
-MIDDLEBURY = ["Adirondack", "ArtL", "Jadeplant", "Piano", "Pipes", "Playroom", "Recycle", "Shelves",
-              "Vintage"]
+# correct points (relative depth error <= 5%) of angtri 0.1's matcher, issue 9's table
+MIDDLEBURY = {"Adirondack": 819, "ArtL": 192, "Jadeplant": 404, "Piano": 826, "Pipes": 1200,
+              "Playroom": 853, "Recycle": 305, "Shelves": 618, "Vintage": 1165}
 
 
 def _middlebury_run(realdata, tmp_path, name, img1=None, rotate=None):
@@ -51,9 +52,9 @@ def _middlebury_run(realdata, tmp_path, name, img1=None, rotate=None):
 @pytest.mark.parametrize("name", MIDDLEBURY)
 def test_middlebury_depth_against_ground_truth_disparity(realdata, tmp_path, name):
     sc, pts, rel, rep = _middlebury_run(realdata, tmp_path, name)
-    assert len(rel) >= 500
-    assert np.mean(rel > 0.05) <= 0.012          # issue 9: gross <= 1% (one point of slack)
-    assert np.median(rel) <= 0.003
+    assert np.mean(rel > 0.05) <= 0.01           # issue 9: gross <= 1%,
+    assert np.median(rel) <= 0.003               # median <= 0.3%,
+    assert (rel <= 0.05).sum() >= 2 * MIDDLEBURY[name]   # twice the correct points
     X, u = pts["positions"], pts["u0"].ravel()
     K0 = sc["K0"]  # the point lies on the keypoint's ray of camera 0
     np.testing.assert_allclose(X[:, 0] / X[:, 2] * K0[0, 0] + K0[0, 2] + 0.5, u, atol=0.5)
@@ -82,7 +83,7 @@ def test_non_rectified_pair_keeps_the_ground_truth(realdata, tmp_path):
     cv2.imwrite(str(tmp_path / "im1_rot.png"), warped)
     _, pts, rel, _ = _middlebury_run(realdata, tmp_path, "Adirondack", tmp_path / "im1_rot.png", Rw)
     assert len(rel) >= 1500
-    assert np.mean(rel > 0.05) <= 0.012 and np.median(rel) <= 0.003
+    assert np.mean(rel > 0.05) <= 0.01 and np.median(rel) <= 0.003
 
 
 def _fountain_camera(d, i):
