@@ -320,3 +320,248 @@ def kernel_linf(f0, f1, R, t, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
 
 KERNELS = {"midpoint": kernel_midpoint, "l1": kernel_l1, "l2": kernel_l2,
            "linf": kernel_linf}
+
+
+# --- structure-of-arrays kernels (one pose for all points) ------------------
+# The same corrections and discard rules, written for LLVM's vectoriser: each
+# chunk of CH points is transposed into x/y/z rows in cache, the inner loop is
+# branch-free (choices are selects, the status integer arithmetic on the
+# comparisons), and nothing is stored that the caller did not ask for: the
+# angle pairs are written only when `want` is set (the errors and parallax
+# of a `Triangulation` are computed on first access by a second call).
+
+CH = 1024
+_SOA = dict(parallel=True, cache=True, error_model="numpy", nogil=True, boundscheck=False,
+            fastmath={"contract", "arcp", "nsz", "afn", "reassoc"})
+_SOA_INLINE = dict(inline="always", cache=True, error_model="numpy", boundscheck=False,
+                   fastmath={"contract", "arcp", "nsz", "afn", "reassoc"})
+
+
+@njit(**_SOA_INLINE)
+def _soa_above(yy, x, c, s):
+    """`_above` without branches: angle atan2(sqrt(yy), x) > eps."""
+    b = x * s
+    pos = (b < 0.0) | (yy * c * c > b * b)
+    neg = (b < 0.0) & (yy * c * c < b * b)
+    return pos if c >= 0.0 else neg
+
+
+@njit(**_SOA_INLINE)
+def _soa_corr_l1(m00, m01, m02, m10, m11, m12, t0, t1, t2):
+    a0, a1, a2 = _cross(m00, m01, m02, t0, t1, t2)
+    b0, b1, b2 = _cross(m10, m11, m12, t0, t1, t2)
+    aa = _dot(a0, a1, a2, a0, a1, a2) * _dot(m10, m11, m12, m10, m11, m12)
+    bb = _dot(b0, b1, b2, b0, b1, b2) * _dot(m00, m01, m02, m00, m01, m02)
+    s0 = aa <= bb            # move m0 onto the plane of m1 (normal b), else m1
+    q0, q1, q2 = (b0 if s0 else a0), (b1 if s0 else a1), (b2 if s0 else a2)
+    p0, p1, p2 = (m00 if s0 else m10), (m01 if s0 else m11), (m02 if s0 else m12)
+    w = _dot(q0, q1, q2, q0, q1, q2)
+    s = _dot(p0, p1, p2, q0, q1, q2)
+    c0, c1, c2 = w * p0 - s * q0, w * p1 - s * q1, w * p2 - s * q2
+    return ((c0 if s0 else m00), (c1 if s0 else m01), (c2 if s0 else m02),
+            (m10 if s0 else c0), (m11 if s0 else c1), (m12 if s0 else c2))
+
+
+@njit(**_SOA_INLINE)
+def _soa_corr_linf(m00, m01, m02, m10, m11, m12, t0, t1, t2):
+    a0, a1, a2 = _cross(m00, m01, m02, t0, t1, t2)
+    b0, b1, b2 = _cross(m10, m11, m12, t0, t1, t2)
+    n1 = _dot(m10, m11, m12, m10, m11, m12)
+    r = math.sqrt(_dot(m00, m01, m02, m00, m01, m02) * n1)
+    r = -r if _dot(a0, a1, a2, b0, b1, b2) < 0.0 else r
+    return _project2(m00, m01, m02, m10, m11, m12,
+                     n1 * a0 + r * b0, n1 * a1 + r * b1, n1 * a2 + r * b2)
+
+
+@njit(**_SOA_INLINE)
+def _soa_corr_l2(m00, m01, m02, m10, m11, m12, t0, t1, t2):
+    x, y, z = abs(t0), abs(t1), abs(t2)
+    kx = (x <= y) & (x <= z)
+    ky = (~kx) & (y <= z)
+    a0 = 0.0 if kx else (-t2 if ky else t1)
+    a1 = t2 if kx else (0.0 if ky else -t0)
+    a2 = -t1 if kx else (t0 if ky else 0.0)
+    b0, b1, b2 = _cross(t0, t1, t2, a0, a1, a2)
+    w = 1.0 / math.sqrt(_dot(t0, t1, t2, t0, t1, t2))
+    b0, b1, b2 = b0 * w, b1 * w, b2 * w
+    w0 = 1.0 / _dot(m00, m01, m02, m00, m01, m02)
+    w1 = 1.0 / _dot(m10, m11, m12, m10, m11, m12)
+    p0, q0 = _dot(a0, a1, a2, m00, m01, m02), _dot(b0, b1, b2, m00, m01, m02)
+    p1, q1 = _dot(a0, a1, a2, m10, m11, m12), _dot(b0, b1, b2, m10, m11, m12)
+    A = p0 * p0 * w0 + p1 * p1 * w1
+    B = p0 * q0 * w0 + p1 * q1 * w1
+    C = q0 * q0 * w0 + q1 * q1 * w1
+    h = math.sqrt(0.25 * (A - C) * (A - C) + B * B)
+    g = -0.5 * abs(A - C) - h
+    ge = A >= C
+    u = B if ge else g
+    v = g if ge else B
+    u = 1.0 if (u == 0.0) & (v == 0.0) else u
+    return _project2(m00, m01, m02, m10, m11, m12,
+                     u * a0 + v * b0, u * a1 + v * b1, u * a2 + v * b2)
+
+
+@njit(**_SOA_INLINE)
+def _soa_status(x0, x1, x2, deg, lam0, lam1, e0, e1, par, ce, se, cp, sp):
+    """(status, point) by precedence, as integer arithmetic on the tests."""
+    deg = deg | ~(math.isfinite(x0) & math.isfinite(x1) & math.isfinite(x2))
+    behind = (lam0 <= 0.0) | (lam1 <= 0.0)
+    large = _soa_above(e0[0], e0[1], ce, se) | _soa_above(e1[0], e1[1], ce, se)
+    low = ~_soa_above(par[0], par[1], cp, sp)
+    code = 3 * np.int8(low)
+    code = 2 if large else code
+    code = 1 if behind else code
+    code = 4 if deg else code
+    return np.int8(code), (_NAN if deg else x0), (_NAN if deg else x1), (_NAN if deg else x2)
+
+
+@njit(**_SOA_INLINE)
+def _soa_transpose_in(f0, f1, a, m, buf):
+    for k in range(m):
+        i = a + k
+        buf[0, k] = f0[i, 0]
+        buf[1, k] = f0[i, 1]
+        buf[2, k] = f0[i, 2]
+        buf[3, k] = f1[i, 0]
+        buf[4, k] = f1[i, 1]
+        buf[5, k] = f1[i, 2]
+
+
+@njit(**_SOA_INLINE)
+def _soa_transpose_out(a, m, buf, st, out_x, out_s, want, pairs, yy_e, x_e, yy_p, x_p):
+    for k in range(m):
+        i = a + k
+        out_x[i, 0] = buf[6, k]
+        out_x[i, 1] = buf[7, k]
+        out_x[i, 2] = buf[8, k]
+        out_s[i] = st[k]
+    if want:
+        for k in range(m):
+            i = a + k
+            yy_e[i, 0], x_e[i, 0] = pairs[0, k], pairs[1, k]
+            yy_e[i, 1], x_e[i, 1] = pairs[2, k], pairs[3, k]
+            yy_p[i], x_p[i] = pairs[4, k], pairs[5, k]
+
+
+@njit(**_SOA_INLINE)
+def _soa_finish(k, m, c, t0, t1, t2, th, buf, st, pairs):
+    """`_finish` for chunk row k: point, status and the angle pairs."""
+    m00, m01, m02, m10, m11, m12 = m
+    c00, c01, c02, c10, c11, c12 = c
+    e0 = _angle_pair(m00, m01, m02, c00, c01, c02)
+    e1 = _angle_pair(m10, m11, m12, c10, c11, c12)
+    z0, z1, z2 = _cross(c10, c11, c12, c00, c01, c02)
+    zz = z0 * z0 + z1 * z1 + z2 * z2
+    par = (zz, _dot(c00, c01, c02, c10, c11, c12))
+    n0 = _dot(c00, c01, c02, c00, c01, c02)
+    n1 = _dot(c10, c11, c12, c10, c11, c12)
+    deg = ~(zz > _SIN_PARALLEL * _SIN_PARALLEL * n0 * n1)
+    w = 1.0 / zz
+    u0, u1, u2 = _cross(t0, t1, t2, c10, c11, c12)
+    v0, v1, v2 = _cross(t0, t1, t2, c00, c01, c02)
+    lam0 = _dot(z0, z1, z2, u0, u1, u2) * w
+    lam1 = _dot(z0, z1, z2, v0, v1, v2) * w
+    code, x0, x1, x2 = _soa_status(t0 + lam0 * c00, t1 + lam0 * c01, t2 + lam0 * c02, deg,
+                                   lam0, lam1, e0, e1, par, th[0], th[1], th[2], th[3])
+    st[k] = code
+    buf[6, k], buf[7, k], buf[8, k] = x0, x1, x2
+    pairs[0, k], pairs[1, k] = e0
+    pairs[2, k], pairs[3, k] = e1
+    pairs[4, k], pairs[5, k] = par
+
+
+@njit(**_SOA_INLINE)
+def _soa_rays(R, buf, k):
+    x0, x1, x2 = buf[0, k], buf[1, k], buf[2, k]
+    return (R[0, 0] * x0 + R[0, 1] * x1 + R[0, 2] * x2,
+            R[1, 0] * x0 + R[1, 1] * x1 + R[1, 2] * x2,
+            R[2, 0] * x0 + R[2, 1] * x1 + R[2, 2] * x2,
+            buf[3, k], buf[4, k], buf[5, k])
+
+
+@njit(**_SOA)
+def soa_l1(f0, f1, R, t, th, out_x, out_s, want, yy_e, x_e, yy_p, x_p):
+    n = f0.shape[0]
+    t0, t1, t2 = t[0], t[1], t[2]
+    for ch in prange((n + CH - 1) // CH):
+        a = ch * CH
+        m = min(n, a + CH) - a
+        buf, pairs, st = np.empty((9, CH)), np.empty((6, CH)), np.empty(CH, np.int8)
+        _soa_transpose_in(f0, f1, a, m, buf)
+        for k in range(m):
+            r = _soa_rays(R, buf, k)
+            c = _soa_corr_l1(r[0], r[1], r[2], r[3], r[4], r[5], t0, t1, t2)
+            _soa_finish(k, r, c, t0, t1, t2, th, buf, st, pairs)
+        _soa_transpose_out(a, m, buf, st, out_x, out_s, want, pairs, yy_e, x_e, yy_p, x_p)
+
+
+@njit(**_SOA)
+def soa_linf(f0, f1, R, t, th, out_x, out_s, want, yy_e, x_e, yy_p, x_p):
+    n = f0.shape[0]
+    t0, t1, t2 = t[0], t[1], t[2]
+    for ch in prange((n + CH - 1) // CH):
+        a = ch * CH
+        m = min(n, a + CH) - a
+        buf, pairs, st = np.empty((9, CH)), np.empty((6, CH)), np.empty(CH, np.int8)
+        _soa_transpose_in(f0, f1, a, m, buf)
+        for k in range(m):
+            r = _soa_rays(R, buf, k)
+            c = _soa_corr_linf(r[0], r[1], r[2], r[3], r[4], r[5], t0, t1, t2)
+            _soa_finish(k, r, c, t0, t1, t2, th, buf, st, pairs)
+        _soa_transpose_out(a, m, buf, st, out_x, out_s, want, pairs, yy_e, x_e, yy_p, x_p)
+
+
+@njit(**_SOA)
+def soa_l2(f0, f1, R, t, th, out_x, out_s, want, yy_e, x_e, yy_p, x_p):
+    n = f0.shape[0]
+    t0, t1, t2 = t[0], t[1], t[2]
+    for ch in prange((n + CH - 1) // CH):
+        a = ch * CH
+        m = min(n, a + CH) - a
+        buf, pairs, st = np.empty((9, CH)), np.empty((6, CH)), np.empty(CH, np.int8)
+        _soa_transpose_in(f0, f1, a, m, buf)
+        for k in range(m):
+            r = _soa_rays(R, buf, k)
+            c = _soa_corr_l2(r[0], r[1], r[2], r[3], r[4], r[5], t0, t1, t2)
+            _soa_finish(k, r, c, t0, t1, t2, th, buf, st, pairs)
+        _soa_transpose_out(a, m, buf, st, out_x, out_s, want, pairs, yy_e, x_e, yy_p, x_p)
+
+
+@njit(**_SOA)
+def soa_midpoint(f0, f1, R, t, th, out_x, out_s, want, yy_e, x_e, yy_p, x_p):
+    n = f0.shape[0]
+    t0, t1, t2 = t[0], t[1], t[2]
+    for ch in prange((n + CH - 1) // CH):
+        a = ch * CH
+        m = min(n, a + CH) - a
+        buf, pairs, st = np.empty((9, CH)), np.empty((6, CH)), np.empty(CH, np.int8)
+        _soa_transpose_in(f0, f1, a, m, buf)
+        for k in range(m):
+            m00, m01, m02, m10, m11, m12 = _soa_rays(R, buf, k)
+            z0, z1, z2 = _cross(m10, m11, m12, m00, m01, m02)
+            zz = z0 * z0 + z1 * z1 + z2 * z2
+            w = 1.0 / zz
+            u0, u1, u2 = _cross(t0, t1, t2, m10, m11, m12)
+            v0, v1, v2 = _cross(t0, t1, t2, m00, m01, m02)
+            lam0 = _dot(z0, z1, z2, u0, u1, u2) * w
+            lam1 = _dot(z0, z1, z2, v0, v1, v2) * w
+            x0 = 0.5 * (t0 + lam0 * m00 + lam1 * m10)
+            x1 = 0.5 * (t1 + lam0 * m01 + lam1 * m11)
+            x2 = 0.5 * (t2 + lam0 * m02 + lam1 * m12)
+            e0 = _angle_pair(m00, m01, m02, x0 - t0, x1 - t1, x2 - t2)
+            e1 = _angle_pair(m10, m11, m12, x0, x1, x2)
+            par = _angle_pair(x0 - t0, x1 - t1, x2 - t2, x0, x1, x2)
+            n0 = _dot(m00, m01, m02, m00, m01, m02)
+            n1 = _dot(m10, m11, m12, m10, m11, m12)
+            deg = ~(zz > _SIN_PARALLEL * _SIN_PARALLEL * n0 * n1)
+            code, y0, y1, y2 = _soa_status(x0, x1, x2, deg, lam0, lam1, e0, e1, par,
+                                           th[0], th[1], th[2], th[3])
+            st[k] = code
+            buf[6, k], buf[7, k], buf[8, k] = y0, y1, y2
+            pairs[0, k], pairs[1, k] = e0
+            pairs[2, k], pairs[3, k] = e1
+            pairs[4, k], pairs[5, k] = par
+        _soa_transpose_out(a, m, buf, st, out_x, out_s, want, pairs, yy_e, x_e, yy_p, x_p)
+
+
+SOA_KERNELS = {"midpoint": soa_midpoint, "l1": soa_l1, "l2": soa_l2, "linf": soa_linf}

@@ -288,16 +288,23 @@ def _triangulate_pairs(obs, a, b, method, max_error, min_parallax):
     if usable.all():
         res = triangulate(f0, f1, np.eye(3), t, method,
                           max_error=max_error, min_parallax=min_parallax)
-        X, status, par = res.points, res.status, res.parallax
+        X, status = res.points, res.status
     else:
         u = np.flatnonzero(usable)
         res = triangulate(f0[u], f1[u], np.eye(3), t[u], method,
                           max_error=max_error, min_parallax=min_parallax)
         status = np.full(len(a), Status.DEGENERATE, np.int8)
-        X, par = np.full((len(a), 3), np.nan), np.full(len(a), np.nan)
-        X[u], status[u], par[u] = res.points, res.status, res.parallax
+        X = np.full((len(a), 3), np.nan)
+        X[u], status[u] = res.points, res.status
     _add_rows(X, obs.centres, b)   # camera b's world-aligned frame -> world
-    return X, status, par
+    return X, status
+
+
+def _parallax(X, ca, cb):
+    """Angle at points X between the rays from centres ca and cb: for a
+    hypothesis that passed cheirality, the parallax of its corrected rays."""
+    u, v = X - ca, X - cb
+    return np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v))
 
 
 HYPOTHESES_PER_CHUNK = 2_000_000   # bounds the memory of the pairwise stage
@@ -341,7 +348,7 @@ def retriangulate_tracks(obs: Observations, method="l1", max_error=math.radians(
         a, b, _, offsets = _hypotheses(obs, int(max_pairs), k0, k1)
         timing["pairs"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        X, status, par = _triangulate_pairs(obs, a, b, method, max_error, min_parallax)
+        X, status = _triangulate_pairs(obs, a, b, method, max_error, min_parallax)
         timing["triangulate"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         win = np.empty(k1 - k0, np.int64)
@@ -349,8 +356,9 @@ def retriangulate_tracks(obs: Observations, method="l1", max_error=math.radians(
               win, reasons[k0:k1])
         ok = win >= 0
         kept[k0:k1] = ok
-        points[k0:k1][ok] = X[win[ok]]
-        parallax[k0:k1][ok] = par[win[ok]]
+        h = win[ok]
+        points[k0:k1][ok] = X[h]
+        parallax[k0:k1][ok] = _parallax(X[h], obs.centres[a[h]], obs.centres[b[h]])
         timing["score"] += time.perf_counter() - t0
         if progress is not None:
             progress(k1, T)

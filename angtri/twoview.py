@@ -5,7 +5,6 @@ Methods: "midpoint", "l1" (min θ0+θ1), "l2" (min sin²θ0+sin²θ1) and "linf"
 criterion over the epipolar planes through the baseline, followed by the
 paper's discard rules (cheirality, max angular error, min parallax).
 """
-from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
@@ -25,7 +24,6 @@ class Status(IntEnum):
     DEGENERATE = 4      # non-finite input, or (corrected) rays parallel
 
 
-@dataclass(frozen=True)
 class Triangulation:
     """Per-point result of a triangulation.
 
@@ -35,11 +33,31 @@ class Triangulation:
     errors   (N, 2) float64, radians: angle between each observed ray and the
              ray from its camera centre to the returned point.
     parallax (N,) float64, radians: angle at the point between the two rays.
+
+    `errors` and `parallax` are computed when first read (then kept), so a
+    caller that needs only points and status never pays for the angles; they
+    are computed from the rays given, so leave those unchanged until then.
     """
-    points: np.ndarray
-    status: np.ndarray
-    errors: np.ndarray
-    parallax: np.ndarray
+    __slots__ = ("points", "status", "_errors", "_parallax", "_lazy")
+
+    def __init__(self, points, status, errors=None, parallax=None, lazy=None):
+        self.points, self.status = points, status
+        self._errors, self._parallax, self._lazy = errors, parallax, lazy
+
+    def _angles(self):
+        if self._errors is None:
+            self._errors, self._parallax = self._lazy()
+            self._lazy = None
+
+    @property
+    def errors(self) -> np.ndarray:
+        self._angles()
+        return self._errors
+
+    @property
+    def parallax(self) -> np.ndarray:
+        self._angles()
+        return self._parallax
 
     @property
     def valid(self) -> np.ndarray:
@@ -105,11 +123,13 @@ def triangulate(rays0, rays1, R, t, method="l1", *, max_error=None,
                              "degrees passed by mistake?)")
     # Disabled rules: an error can never exceed pi, a parallax never be below 0.
     th = _cos_sin(max_error, np.pi) + _cos_sin(min_parallax, 0.0)
+    if len(R) == 1 and len(t) == 1:
+        return _single_pose(f0, f1, R[0], t[0], method, th)
     out = Triangulation(np.empty((n, 3)), np.empty(n, np.int8),
                         np.empty((n, 2)), np.empty(n))
-    # Angles leave the kernel as (|a x b|^2, a . b); a chunk's scratch stays
-    # in cache and one vectorised sqrt + arctan2 per chunk turns pairs into
-    # radians (see _kernels).
+    # Per-point poses: angles leave the kernel as (|a x b|^2, a . b); a
+    # chunk's scratch stays in cache and one vectorised sqrt + arctan2 per
+    # chunk turns pairs into radians (see _kernels).
     kernel = _kernels.KERNELS[method]
     x_e, x_p = np.empty((_CHUNK, 2)), np.empty(_CHUNK)
     for a in range(0, n, _CHUNK):
@@ -121,6 +141,33 @@ def triangulate(rays0, rays1, R, t, method="l1", *, max_error=None,
         np.arctan2(np.sqrt(e, out=e), x_e[:b - a], out=e)
         np.arctan2(np.sqrt(p, out=p), x_p[:b - a], out=p)
     return out
+
+
+def _single_pose(f0, f1, R, t, method, th):
+    """One pose for all points: the structure-of-arrays kernels (see
+    _kernels), points and status now, the angles on first read."""
+    n = len(f0)
+    kernel = _kernels.SOA_KERNELS[method]
+    th = np.array(th, dtype=np.float64)
+    points, status = np.empty((n, 3)), np.empty(n, np.int8)
+    none2, none1 = np.empty((0, 2)), np.empty(0)
+    kernel(f0, f1, R, t, th, points, status, False, none2, none2, none1, none1)
+
+    def angles():
+        # The pass again, in chunks whose scratch stays in cache, keeping the
+        # angle pairs this time; one vectorised sqrt + arctan2 per chunk.
+        errors, parallax = np.empty((n, 2)), np.empty(n)
+        c = min(n, _CHUNK)
+        xs, ss, x_e, x_p = np.empty((c, 3)), np.empty(c, np.int8), np.empty((c, 2)), np.empty(c)
+        for a in range(0, n, _CHUNK):
+            b = min(n, a + _CHUNK)
+            e, p = errors[a:b], parallax[a:b]
+            kernel(f0[a:b], f1[a:b], R, t, th, xs[:b - a], ss[:b - a], True, e, x_e[:b - a],
+                   p, x_p[:b - a])
+            np.arctan2(np.sqrt(e, out=e), x_e[:b - a], out=e)
+            np.arctan2(np.sqrt(p, out=p), x_p[:b - a], out=p)
+        return errors, parallax
+    return Triangulation(points, status, lazy=angles)
 
 
 def relative_pose(R0, t0, R1, t1):
@@ -147,5 +194,5 @@ def triangulate_world(rays0, rays1, cam0_from_world, cam1_from_world,
     R1, t1 = np.asarray(R1, dtype=np.float64), np.asarray(t1, dtype=np.float64)
     # x_world = R1^T (x1 - t1), row-wise for per-point poses.
     world = np.einsum("...ji,...j->...i", R1, res.points - t1)
-    return Triangulation(np.ascontiguousarray(world), res.status, res.errors,
-                         res.parallax)
+    return Triangulation(np.ascontiguousarray(world), res.status,
+                         lazy=lambda: (res.errors, res.parallax))

@@ -13,8 +13,11 @@ def main():
     from angtri.matching import epipolar_match
     rng = np.random.default_rng(0)
     f = rng.normal(size=(64, 3)) + [0, 0, 4]
-    for m in angtri.METHODS:
-        angtri.triangulate(f, f + [0.1, 0, 0], np.eye(3), [0.1, 0, 0], m, max_error=0.1, min_parallax=0.01)
+    for m in angtri.METHODS:   # one pose (structure-of-arrays kernels), then per-point poses
+        angtri.triangulate(f, f + [0.1, 0, 0], np.eye(3), [0.1, 0, 0], m, max_error=0.1,
+                           min_parallax=0.01).errors
+        angtri.triangulate(f, f + [0.1, 0, 0], np.broadcast_to(np.eye(3), (64, 3, 3)),
+                           np.broadcast_to([0.1, 0, 0], (64, 3)), m)
     d = rng.integers(0, 255, (64, 128)).astype(np.uint8)
     epipolar_match(f, f, d, d, np.eye(3), [1.0, 0, 0], 0.01)
     if (FIXTURES / "pinhole_model").is_dir():  # a source checkout: the pipelines too

@@ -12,7 +12,9 @@ import numpy as np
 from angtri import synthetic
 
 PAPER = {"midpoint": 1.0, "l1": 0.71, "l2": 0.016, "linf": 0.33}  # Table 3, relative to midpoint
-TARGET = {"midpoint": 2.0, "l1": 2.0, "l2": 1.2, "linf": 1.6}   # x numpy midpoint, issue #2
+TARGET = {"midpoint": 6.0, "l1": 6.0, "l2": 4.0, "linf": 5.0}   # x numpy midpoint, issue 13
+EARLIER = {"midpoint": 2.2, "l1": 2.1, "l2": 1.65, "linf": 1.75}  # angtri 0.1 (README)
+TARGET_ANGLES = 3.5   # the same calls followed by reading .errors and .parallax
 
 
 def best_of(f, n=5):
@@ -53,8 +55,9 @@ def kernels(n=2_000_000):
     th = dict(max_error=math.radians(2), min_parallax=math.radians(1.5))
     runs = {"numpy": lambda: numpy_midpoint(soa0, soa1, R, t)}
     for m in angtri.METHODS:
-        angtri.triangulate(f0[:10], f1[:10], R, t, m)  # load the compiled kernel
+        angtri.triangulate(f0[:10], f1[:10], R, t, m).errors  # load the compiled kernel
         runs[m] = lambda m=m: angtri.triangulate(f0, f1, R, t, m, **th)
+        runs[m + "+angles"] = lambda m=m: _read_angles(angtri.triangulate(f0, f1, R, t, m, **th))
     # Interleaved rounds, best of each: drift of this noisy machine hits
     # every contender alike.
     best = {k: math.inf for k in runs}
@@ -69,14 +72,23 @@ def kernels(n=2_000_000):
     print(f"one thread, N = {n:,}, thresholds on (2 deg, 1.5 deg), best of 7 interleaved rounds")
     print(f"  numpy midpoint (SoA)     {base / 1e6:7.2f} M points/s")
     print(f"  cv2.triangulatePoints    {cv / 1e6:7.2f} M points/s")
-    print(f"  {'method':<10}{'M pts/s':>9}{'x numpy mid':>13}{'target':>8}{'x cv2':>8}{'rel. midpoint':>15}{'paper':>7}")
-    for m, s in speeds.items():
-        print(f"  {m:<10}{s / 1e6:9.2f}{s / base:13.2f}{TARGET[m]:8.1f}{s / cv:8.2f}"
+    print(f"  {'method':<10}{'M pts/s':>9}{'x numpy mid':>13}{'target':>8}{'0.1 was':>9}"
+          f"{'+angles x':>11}{'target':>8}{'x cv2':>8}{'rel. midpoint':>15}{'paper':>7}")
+    for m in angtri.METHODS:
+        s, sa = speeds[m], speeds[m + "+angles"]
+        print(f"  {m:<10}{s / 1e6:9.2f}{s / base:13.2f}{TARGET[m]:8.1f}{EARLIER[m]:9.2f}"
+              f"{sa / base:11.2f}{TARGET_ANGLES:8.1f}{s / cv:8.2f}"
               f"{s / speeds['midpoint']:15.3f}{PAPER[m]:7.3f}")
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-    s_all = n / best_of(lambda: angtri.triangulate(f0, f1, R, t, "l1"), 3)
-    print(f"  l1 on {numba.config.NUMBA_NUM_THREADS} threads: {s_all / 1e6:.2f} M/s "
-          f"({s_all / speeds['l1']:.2f}x one thread)")
+    threads = numba.config.NUMBA_NUM_THREADS
+    numba.set_num_threads(threads)
+    for m in angtri.METHODS:
+        s_all = n / best_of(lambda: angtri.triangulate(f0, f1, R, t, m, **th), 5)
+        print(f"  {m} on {threads} threads: {s_all / 1e6:.2f} M/s ({s_all / speeds[m]:.2f}x one thread;"
+              f" target 1.8x)")
+
+
+def _read_angles(res):
+    return res.errors, res.parallax
 
 
 if __name__ == "__main__":

@@ -231,6 +231,36 @@ def test_per_point_poses_equal_one_call_per_pose():
             assert batch.status[i] == one.status[0]
 
 
+def test_one_pose_kernels_equal_the_per_point_kernels():
+    """One pose for all points runs the structure-of-arrays kernels, per-point
+    poses the others: same statuses, points and angles (to rounding), also
+    across their chunk boundaries (1024 and 16384 points) and near every
+    threshold; the angles are computed only when read."""
+    rng = np.random.default_rng(11)
+    n = 2 * 16384 + 1027
+    R, t = synthetic.random_rotation(rng), rng.normal(size=3)
+    X0 = rng.normal(size=(n, 3)) * 2 + (0, 0, 3)
+    X0[::97] *= -1                          # some behind the cameras
+    X1 = X0 @ R.T + t
+    f0 = synthetic.perturb(X0 / np.linalg.norm(X0, axis=1, keepdims=True), 0.03, rng)
+    f1 = synthetic.perturb(X1 / np.linalg.norm(X1, axis=1, keepdims=True), 0.03, rng)
+    f1[::101] = f0[::101] @ R.T               # parallel rays: degenerate
+    Rs, ts = np.broadcast_to(R, (n, 3, 3)).copy(), np.broadcast_to(t, (n, 3)).copy()
+    th = dict(max_error=0.03, min_parallax=0.05)
+    for method in angtri.METHODS:
+        one = angtri.triangulate(f0, f1, R, t, method, **th)
+        assert one._errors is None             # nothing spent on angles yet
+        per = angtri.triangulate(f0, f1, Rs, ts, method, **th)
+        np.testing.assert_array_equal(one.status, per.status)
+        assert len(set(one.status)) == 5      # every status occurs
+        ok = np.isfinite(per.points).all(1)
+        assert np.array_equal(ok, np.isfinite(one.points).all(1))
+        np.testing.assert_allclose(one.points[ok], per.points[ok], rtol=1e-9, atol=1e-9)
+        fin = per.status != Status.DEGENERATE   # (no meaningful angles there)
+        np.testing.assert_allclose(one.errors[fin], per.errors[fin], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(one.parallax[fin], per.parallax[fin], rtol=0, atol=1e-9)
+
+
 # --- properties ---------------------------------------------------------------
 
 def _problem(seed, n=50):
