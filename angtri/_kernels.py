@@ -479,6 +479,10 @@ def _soa_rays(R, buf, k):
             buf[3, k], buf[4, k], buf[5, k])
 
 
+# One kernel per correction, alike but for the call in the inner loop: the
+# correction must be inlined there for LLVM to vectorise the loop, and numba
+# inlines a function passed as an argument only per compiled kernel anyway.
+
 @njit(**_SOA)
 def soa_l1(f0, f1, R, t, th, out_x, out_s, want, yy_e, x_e, yy_p, x_p):
     n = f0.shape[0]
