@@ -322,7 +322,10 @@ def _check_images(rec, ids, images):
     paths, missing = {}, []
     for i in ids:
         p = images / rec.images[i].name
-        (paths.__setitem__(i, p) if p.is_file() else missing.append(rec.images[i].name))
+        if p.is_file():
+            paths[i] = p
+        else:
+            missing.append(rec.images[i].name)
     if missing:
         raise ModelError(f"{images}: {len(missing)} of the model's {len(ids)} posed images not found "
                          f"({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''})")

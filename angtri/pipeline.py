@@ -22,7 +22,10 @@ def image_files(rec, images, image_ids=None):
     for i in ids:
         name = rec.images[i].name
         p = images / name
-        (found.__setitem__(i, p) if p.is_file() else missing.append(name))
+        if p.is_file():
+            found[i] = p
+        else:
+            missing.append(name)
     if ids and not found:
         raise colmap.ModelError(f"{images}: none of the model's {len(ids)} images is there "
                                 f"(looked for {rec.images[ids[0]].name}, ...)")
