@@ -359,8 +359,8 @@ def run_triangulate(model_dir, images, output, pairs=None, method="l1", max_erro
     inputs = (model_dir, images, pairs)
     export.check_target(output, overwrite, inputs)
     step("reading model")
-    files = colmap.read_files(model_dir)
-    rec = colmap.read_model(model_dir, need_points=False)
+    rec, arrays = colmap.read_model(model_dir, need_points=False, with_arrays=True)
+    files = arrays["files"]   # parsed once, by read_model
     ids = _posed_images(rec, model_dir)
     paths = _check_images(rec, ids, images)
     names = [rec.images[i].name for i in ids]
@@ -376,7 +376,7 @@ def run_triangulate(model_dir, images, output, pairs=None, method="l1", max_erro
     res = _triangulate(rec, lambda i: _load(paths[i], cam_of[i]), ids, pair_idx, method,
                        rad(max_error_deg), rad(min_parallax_deg), min_track_length, features,
                        max_features, epipolar_px, ratio, matcher, max_pairs, refine,
-                       None if progress is None else (lambda d, s: step(d, s)))
+                       progress)
     timing = dict(res.timing_s)
     if not len(res.points):
         raise ModelError(f"no point survived: {sum(len(f) for f in res.features.values())} keypoints, "
