@@ -225,8 +225,9 @@ def angular_metric(dirs):
     return np.stack([e1, e2], axis=1).astype(np.float32)
 
 
-def pixel_metric(rec, obs: Observations, step=1e-6):
-    """(M, 2, 3) float32 metric G per observation: for a world point X seen
+def pixel_metric(cameras, obs: Observations, step=1e-6):
+    """(M, 2, 3) float32 metric G per observation (`cameras`: {camera_id:
+    pycolmap.Camera}, e.g. a Reconstruction's): for a world point X seen
     from the observation's centre c along its world ray d,
     |G (X-c)|^2 / (d.(X-c))^2 is, to first order, its squared reprojection
     error in pixels.
@@ -243,7 +244,7 @@ def pixel_metric(rec, obs: Observations, step=1e-6):
     e1, e2 = _tangent_basis(r)
     U = np.empty((3, len(r), 2))
     for cid, rows in obs.by_camera():
-        cam = rec.cameras[cid]
+        cam = cameras[cid]
         if len(rows) == len(r):  # one camera: no gathers
             rows = slice(None)
         rr = r[rows]

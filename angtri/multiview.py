@@ -3,7 +3,7 @@
 Features once per image (`matching.features`), pose-guided matching per pair
 (`matching.match`), tracks by union of the matches (never two keypoints of one
 image in a track), then the track machinery of `retriangulate` (pairwise
-hypotheses, discard rules, scoring, refinement in pixels).
+hypotheses, discard rules, scoring, refinement).
 """
 import itertools
 import math
@@ -241,12 +241,12 @@ def triangulate_images(rec, images, pairs=None, method="l1", max_error=math.radi
 def _triangulate(rec, images, image_ids, pairs, method="l1", max_error=math.radians(2.0),
                  min_parallax=math.radians(1.5), min_track_length=2, features="sift",
                  max_features=None, epipolar_px=2.0, ratio=None, matcher="verified",
-                 max_pairs=10, refine=True, progress=None) -> Triangulated:
+                 max_pairs=10, refine="angular", progress=None) -> Triangulated:
     """Features, matches, tracks and points for the posed images `image_ids`
     of `rec` (BGR images from `images`, a callable). pairs: index pairs into
     image_ids. `progress(desc, iterable)` wraps long loops."""
     from . import matching
-    from .cameras import observations, pixel_metric, pose_arrays
+    from .cameras import observations, pose_arrays
     from .tracks import retriangulate_tracks
     timing = {}
     t0 = time.perf_counter()
@@ -289,8 +289,8 @@ def _triangulate(rec, images, image_ids, pairs, method="l1", max_error=math.radi
 
     t0 = time.perf_counter()
     obs = observations(rec, arrays)
-    metric = pixel_metric(rec, obs) if refine else None
-    res = retriangulate_tracks(obs, method, max_error, min_parallax, max_pairs, refine, metric)
+    res = retriangulate_tracks(obs, method, max_error, min_parallax, max_pairs, refine,
+                               cameras=rec.cameras)
     row_track = obs.row_track
     n_in = np.bincount(row_track, res.inlier, minlength=T)
     kept = res.kept & (n_in >= max(2, int(min_track_length)))
@@ -348,12 +348,14 @@ def _load(path, cam):
 
 def run_triangulate(model_dir, images, output, pairs=None, method="l1", max_error_deg=2.0,
                     min_parallax_deg=1.5, min_track_length=2, features="sift", max_features=None,
-                    epipolar_px=2.0, ratio=None, matcher="verified", max_pairs=10, refine=True,
+                    epipolar_px=2.0, ratio=None, matcher="verified", max_pairs=10, refine="angular",
                     overwrite=False, progress=None):
     """Read MODEL_DIR's cameras and poses, match the images under `images`,
     triangulate, and write sparse/, points.ply, report.json and report.html
     into `output` (all or nothing). Returns the report dict."""
     from .pipeline import cloud_views, colours_from_images, per_image_rows
+    from .tracks import refine_mode
+    refine = refine_mode(refine)
     t_start = time.perf_counter()
     step = (lambda s, seq=None: seq) if progress is None else progress
     inputs = (model_dir, images, pairs)

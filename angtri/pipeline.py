@@ -62,11 +62,13 @@ def colours_from_images(rec, obs, rows, files, fallback):
 
 
 def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_parallax_deg=1.5,
-                      max_pairs=10, refine=True, images=None, overwrite=False, progress=None):
+                      max_pairs=10, refine="angular", images=None, overwrite=False, progress=None):
     """Read MODEL_DIR, retriangulate, write points.ply, sparse/, report.json
     and report.html into `output` (all or nothing). Returns the report dict.
     `progress(stage)` is called as each stage starts, and `progress(stage,
     detail)` within a long one."""
+    from .tracks import refine_mode
+    refine = refine_mode(refine)
     step = progress or (lambda stage, detail=None: None)
     t_start = time.perf_counter()
     timing = {}

@@ -104,6 +104,9 @@ MODEL_KINDS = {
     "pinhole": ("PINHOLE", 640, 480, [500.0, 500.0, 320.0, 240.0], 1.0),
     "fisheye": ("OPENCV_FISHEYE", 640, 640, [180.0, 180.0, 320.0, 320.0, 0.0, 0.0, 0.0, 0.0], 0.5),
     "equirect": ("EQUIRECTANGULAR", 1024, 512, [1024.0, 512.0], 0.5),
+    # strong barrel distortion (k1 = -15 in normalised units, as real models
+    # of long-focal cameras carry): monotonic only within r < 0.149
+    "radial": ("SIMPLE_RADIAL", 640, 480, [3400.0, 320.0, 240.0, -15.0], 1.0),
 }
 
 
@@ -115,16 +118,18 @@ def _visible(cam, xc, kind):
         & (uv[:, 0] < cam.width) & (uv[:, 1] < cam.height)
     if kind == "pinhole":
         ok &= xc[:, 2] > 0
+    elif kind == "radial":
+        ok &= (xc[:, 2] > 0) & (np.linalg.norm(xc[:, :2], axis=1) < 0.13 * xc[:, 2])
     elif kind == "fisheye":  # up to 100 degrees off the optical axis (200-degree lens)
         ok &= np.arctan2(np.linalg.norm(xc[:, :2], axis=1), xc[:, 2]) < np.radians(100)
     return uv, ok
 
 
 def synthetic_model(kind, n_points=400, n_images=6, seed=0, point_noise=0.05):
-    """A `pycolmap.Reconstruction` of `kind` ('pinhole', 'fisheye' or
-    'equirect') with Gaussian pixel noise, and its ground-truth points.
+    """A `pycolmap.Reconstruction` of `kind` ('pinhole', 'radial', 'fisheye'
+    or 'equirect') with Gaussian pixel noise, and its ground-truth points.
 
-    Pinhole cameras stand on an arc looking at a cloud; fisheye and
+    Pinhole (and strongly distorted 'radial') cameras stand on an arc looking at a cloud; fisheye and
     equirectangular cameras stand inside a 'room' of points around them, so
     many observations lie more than 90 degrees off the optical axis. The
     model's own point positions are the truth plus N(0, point_noise^2) noise,
@@ -135,8 +140,8 @@ def synthetic_model(kind, n_points=400, n_images=6, seed=0, point_noise=0.05):
     model, w, h, params, sigma = MODEL_KINDS[kind]
     cam = pycolmap.Camera.create_from_model_name(1, model, 1.0, w, h)
     cam.params = params
-    if kind == "pinhole":
-        X = rng.normal(0, 1.0, (n_points, 3)) + (0, 0, 6)
+    if kind in ("pinhole", "radial"):
+        X = rng.normal(0, 1.0 if kind == "pinhole" else 0.3, (n_points, 3)) + (0, 0, 6)
         poses = [look_at(np.array([3 * np.sin(a), 0.3 * rng.normal(), 6 - 6 * np.cos(a)]), (0, 0, 6))
                  for a in np.linspace(-0.5, 0.5, n_images)]
     else:
@@ -324,3 +329,98 @@ def write_text_model(folder, cam, poses, names):
         lines.append(f"{k} {w!r} {x!r} {y!r} {z!r} " + " ".join(repr(float(v)) for v in t) + f" 1 {name}\n")
     (folder / "images.txt").write_text("\n".join(lines) + "\n")
     (folder / "points3D.txt").write_text("")
+
+
+# --- big models written straight to COLMAP binary files (benchmarks) ---------
+
+def _write_model(folder, poses, X, rng, sigma=1.0, in_view=None):
+    """cameras.bin, images.bin and points3D.bin of PINHOLE 640x480 (f 500)
+    cameras `poses` [(R, t)] seeing points X with pixel noise sigma; points
+    seen fewer than twice are left out. in_view(i, idx) -> candidate point
+    indices for image i (default: all). Returns the number of observations."""
+    from . import colmap
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    mid = colmap._MODEL_ID["PINHOLE"]
+    cams = {1: (mid, 640, 480, np.array([500.0, 500.0, 320.0, 240.0]))}
+    kps, obs_p, obs_i, obs_j = [], [], [], []
+    for i, (R, t) in enumerate(poses):
+        cand = np.arange(len(X)) if in_view is None else in_view(i)
+        xc = X[cand] @ R.T + t
+        uv = xc[:, :2] / xc[:, 2:] * 500.0 + (320.0, 240.0)
+        ok = (xc[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
+        idx = cand[ok]
+        kps.append(uv[ok] + rng.normal(0, sigma, (len(idx), 2)))
+        obs_p.append(idx)
+        obs_i.append(np.full(len(idx), i + 1, np.uint32))
+        obs_j.append(np.arange(len(idx), dtype=np.uint32))
+    p, im, j = np.concatenate(obs_p), np.concatenate(obs_i), np.concatenate(obs_j)
+    order = np.lexsort((im, p))
+    p, im, j = p[order], im[order], j[order]
+    count = np.bincount(p, minlength=len(X))
+    keep = count[p] >= 2
+    p, im, j = p[keep], im[keep], j[keep]
+    pts = np.flatnonzero(count >= 2)
+    ptr = np.concatenate([[0], np.cumsum(count[pts])]).astype(np.int64)
+    pid = np.full(len(X), colmap.INVALID_POINT3D, np.uint64)
+    pid[pts] = pts + 1
+    imgs, points2D = {}, {}
+    for i, (R, t) in enumerate(poses):
+        q = _quaternion(R)
+        imgs[i + 1] = (q, np.asarray(t, float), 1, f"img_{i:05d}.png")
+        points2D[i + 1] = (kps[i], pid[obs_p[i]])
+    (folder / "cameras.bin").write_bytes(colmap._cameras_bin(cams))
+    (folder / "images.bin").write_bytes(colmap._images_bin(imgs, points2D))
+    xyz = X[pts] + rng.normal(0, 0.05, (len(pts), 3))
+    rgb = np.tile(np.array([200, 120, 40], np.uint8), (len(pts), 1))
+    (folder / "points3D.bin").write_bytes(colmap._points3D_bin(
+        (pts + 1).astype(np.uint64), xyz, rgb, np.zeros(len(pts)), ptr, np.column_stack([im, j])))
+    return int(ptr[-1])
+
+
+def _quaternion(R):
+    """Unit quaternion (w, x, y, z) of a rotation matrix near the identity or not."""
+    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    if w > 1e-3:
+        return np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
+                         (R[1, 0] - R[0, 1]) / (4 * w)])
+    i = int(np.argmax(np.diag(R)))
+    j, k = (i + 1) % 3, (i + 2) % 3
+    v = np.empty(4)
+    v[1 + i] = np.sqrt(max(0.0, 1 + R[i, i] - R[j, j] - R[k, k])) / 2
+    v[0] = (R[k, j] - R[j, k]) / (4 * v[1 + i])
+    v[1 + j] = (R[j, i] + R[i, j]) / (4 * v[1 + i])
+    v[1 + k] = (R[k, i] + R[i, k]) / (4 * v[1 + i])
+    return v
+
+
+def write_strip_model(folder, n_points=100_000, n_images=200, seed=0, sigma=1.0):
+    """`strip_model`'s scene (tracks of ~10) written straight to a binary
+    model in `folder`, vectorised: 10 M observations in seconds. Returns
+    the number of observations."""
+    rng = np.random.default_rng(seed)
+    X = np.column_stack([rng.uniform(-3, n_images + 3, n_points), rng.uniform(-3, 3, n_points),
+                         rng.uniform(6, 10, n_points)])
+    X = X[np.argsort(X[:, 0])]
+    poses = []
+    for i in range(n_images):
+        R = rotation(rng.normal(0, 0.01, 3))
+        poses.append((R, -R @ np.array([i, rng.normal(0, 0.1), 0.0])))
+    lo = np.searchsorted(X[:, 0], np.arange(n_images) - 8.0)
+    hi = np.searchsorted(X[:, 0], np.arange(n_images) + 8.0)
+    return _write_model(folder, poses, X, rng, sigma, lambda i: np.arange(lo[i], hi[i]))
+
+
+def write_orbit_model(folder, n_points=2000, n_images=300, seed=0, sigma=1.0):
+    """Long tracks (100-300 observations): `n_images` cameras on a ring
+    around a compact cloud, each looking at it; every point is seen by each
+    camera with probability 1/3 to 1. Returns the number of observations."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(0, 0.7, (n_points, 3))
+    p_seen = rng.uniform(1 / 3, 1, n_points)
+    poses = []
+    for a in np.linspace(0, 2 * np.pi, n_images, endpoint=False):
+        c = np.array([10 * np.sin(a), rng.normal(0, 0.5), 10 * np.cos(a)])
+        poses.append(look_at(c, np.zeros(3)))
+    return _write_model(folder, poses, X, rng, sigma,
+                        lambda i: np.flatnonzero(rng.uniform(size=n_points) < p_seen))

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
+from . import colmap
 from .cameras import Observations, angular_metric
 from .twoview import Status, triangulate
 
@@ -203,6 +204,475 @@ def _refine(X, ptr, inlier, dirs, centres, G, iters, eps, out, out_err, out_take
                 out_err[o] = _obs_error(x, dirs[o], centres[o])
 
 
+# --- refinement in the method's own criterion ---------------------------------
+#
+# Each inlier o of a track sees X along v = X - c_o, n = |v|, u = v / n; its
+# angular error is theta = atan2(|d x u|, d.u) and grad theta = -q / (n sin
+# theta), q = d - (d.u) u (|q| = sin theta). The criteria: l1 sum theta, l2
+# (and midpoint) sum sin^2 theta, linf max theta. Each step is Newton's with
+# the exact gradient and a positive semi-definite model of the Hessian, then
+# an Armijo backtracking line search on the exact criterion, so every accepted
+# step lowers it:
+#   sum rho(theta): H = sum rho'(theta)/theta (Q + max(p - 2, 0) g^ g^T) / n^2
+# with Q = I - u u^T and g^ the unit gradient direction, rho = theta^p (the
+# IRLS / Weiszfeld majoriser for p = 1), and for sin^2 the Gauss-Newton
+# 2 sum Q / n^2. l1's optimum often lies on one of the rays (as with two
+# views), where theta has a kink; it is minimised as sum sqrt(theta^2 + k^2),
+# smooth, with k falling from a tenth of the mean error by factors of 100 to
+# 1e-10 rad (warm-started: Newton converges fast at each scale), so that the
+# result is within n 1e-10 of the sum of angles' minimum. linf (quasi-convex) is the limit of (sum theta^p)^(1/p): p
+# rises from 8 to 2^21 by factors of 4, each stage warm-started from the
+# last, so max theta is within ln(n) / 2^21 of its minimum (relative) at worst.
+
+_KINK = 1e-12
+_LINF_P = (16.0, 128.0, 1024.0, 8192.0, 65536.0, 524288.0, 4194304.0)
+
+
+@njit(**_NJ)
+def _criterion(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-1):
+    """(sum rho over the inliers, max theta): kind 0 rho = (theta/scale)^p
+    (p = 1: sqrt(theta^2 + scale^2)), kind 1 rho = sin^2 theta; without
+    observation `skip`."""
+    f, mx = 0.0, 0.0
+    for o in range(s, e):
+        if not inlier[o] or o == skip:
+            continue
+        d, c = dirs[o], centres[o]
+        v0, v1, v2 = x0 - c[0], x1 - c[1], x2 - c[2]
+        w0 = d[1] * v2 - d[2] * v1
+        w1 = d[2] * v0 - d[0] * v2
+        w2 = d[0] * v1 - d[1] * v0
+        ww = w0 * w0 + w1 * w1 + w2 * w2
+        th = math.atan2(math.sqrt(ww), d[0] * v0 + d[1] * v1 + d[2] * v2)
+        mx = max(mx, th)
+        if kind == 1:
+            f += ww / (v0 * v0 + v1 * v1 + v2 * v2)
+        elif p == 1.0:
+            f += math.sqrt(th * th + scale * scale)
+        else:
+            f += (th / scale) ** p
+    return f, mx
+
+
+@njit(**_NJ)
+def _solve3(h00, h01, h02, h11, h12, h22, g0, g1, g2):
+    """(-h^-1 g, whether symmetric h is positive definite)."""
+    c00 = h11 * h22 - h12 * h12
+    c01 = h12 * h02 - h01 * h22
+    c02 = h01 * h12 - h11 * h02
+    det = h00 * c00 + h01 * c01 + h02 * c02
+    if not (h00 > 0 and h00 * h11 - h01 * h01 > 0 and det > 1e-300 and math.isfinite(det)):
+        return 0.0, 0.0, 0.0, False
+    c11 = h00 * h22 - h02 * h02
+    c12 = h02 * h01 - h00 * h12
+    c22 = h00 * h11 - h01 * h01
+    return (-(g0 * c00 + g1 * c01 + g2 * c02) / det,
+            -(g0 * c01 + g1 * c11 + g2 * c12) / det,
+            -(g0 * c02 + g1 * c12 + g2 * c22) / det, True)
+
+
+@njit(**_NJ)
+def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-1):
+    """Gradient (3), exact Hessian (6: 00 01 02 11 12 22) and its positive
+    semi-definite model (6) of the criterion at X, without observation skip.
+
+    With a = d.v, s = |d x v| = n sin theta: grad theta = alpha v + beta d,
+    alpha = a / (s n^2), beta = -1/s, and its Hessian is
+    -a (1/(s^3 n^2) + 2/(s n^4)) v v^T + (v d^T + d v^T) / s^3
+    - a d d^T / s^3 + alpha I; every term below is a combination of v v^T,
+    v d^T + d v^T, d d^T and I."""
+    g0 = g1 = g2 = 0.0
+    e00 = e01 = e02 = e11 = e12 = e22 = 0.0   # exact Hessian
+    m00 = m01 = m02 = m11 = m12 = m22 = 0.0   # model
+    for o in range(s, e):
+        if not inlier[o] or o == skip:
+            continue
+        d0, d1, d2 = dirs[o, 0], dirs[o, 1], dirs[o, 2]
+        v0, v1, v2 = x0 - centres[o, 0], x1 - centres[o, 1], x2 - centres[o, 2]
+        n2 = v0 * v0 + v1 * v1 + v2 * v2
+        a = d0 * v0 + d1 * v1 + d2 * v2
+        w0 = d1 * v2 - d2 * v1
+        w1 = d2 * v0 - d0 * v2
+        w2 = d0 * v1 - d1 * v0
+        sn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        th = math.atan2(sn, a)
+        # rho' (r1), rho'' (r2); the model: m (I - v v^T / n^2) / n^2 + b g g^T
+        if kind == 1:
+            r1, r2 = 2.0 * sn * a / n2, 2.0 * (a * a - sn * sn) / n2
+            m, b = 2.0, 0.0
+        elif p == 1.0:
+            rk = math.sqrt(th * th + scale * scale)
+            r1, r2 = th / rk, scale * scale / (rk * rk * rk)
+            m, b = 1.0 / rk, 0.0
+        else:
+            r1 = p * (th / scale) ** (p - 1.0) / scale
+            m = p * (th / scale) ** (p - 2.0) / (scale * scale)
+            r2 = (p - 1.0) * m
+            b = (p - 2.0) * m
+        m /= n2
+        if sn > 0:
+            alpha, beta = a / (sn * n2), -1.0 / sn
+            s3 = sn * sn * sn
+            g0 += r1 * (alpha * v0 + beta * d0)
+            g1 += r1 * (alpha * v1 + beta * d1)
+            g2 += r1 * (alpha * v2 + beta * d2)
+            # exact: r2 g g^T + r1 Hessian(theta); model: m Q + b g g^T
+            cvv = r2 * alpha * alpha - r1 * a * (1.0 / (s3 * n2) + 2.0 / (sn * n2 * n2))
+            cvd = r2 * alpha * beta + r1 / s3
+            cdd = r2 * beta * beta - r1 * a / s3
+            ci = r1 * alpha
+            mvv, mvd, mdd = b * alpha * alpha - m / n2, b * alpha * beta, b * beta * beta
+        else:   # X on the ray: the gradient is 0 (l2, linf) or a kink (l1)
+            cvv, cvd, cdd, ci = -m / n2, 0.0, 0.0, m
+            mvv, mvd, mdd = -m / n2, 0.0, 0.0
+        e00 += cvv * v0 * v0 + 2.0 * cvd * v0 * d0 + cdd * d0 * d0 + ci
+        e01 += cvv * v0 * v1 + cvd * (v0 * d1 + d0 * v1) + cdd * d0 * d1
+        e02 += cvv * v0 * v2 + cvd * (v0 * d2 + d0 * v2) + cdd * d0 * d2
+        e11 += cvv * v1 * v1 + 2.0 * cvd * v1 * d1 + cdd * d1 * d1 + ci
+        e12 += cvv * v1 * v2 + cvd * (v1 * d2 + d1 * v2) + cdd * d1 * d2
+        e22 += cvv * v2 * v2 + 2.0 * cvd * v2 * d2 + cdd * d2 * d2 + ci
+        m00 += mvv * v0 * v0 + 2.0 * mvd * v0 * d0 + mdd * d0 * d0 + m
+        m01 += mvv * v0 * v1 + mvd * (v0 * d1 + d0 * v1) + mdd * d0 * d1
+        m02 += mvv * v0 * v2 + mvd * (v0 * d2 + d0 * v2) + mdd * d0 * d2
+        m11 += mvv * v1 * v1 + 2.0 * mvd * v1 * d1 + mdd * d1 * d1 + m
+        m12 += mvv * v1 * v2 + mvd * (v1 * d2 + d1 * v2) + mdd * d1 * d2
+        m22 += mvv * v2 * v2 + 2.0 * mvd * v2 * d2 + mdd * d2 * d2 + m
+    return (g0, g1, g2, e00, e01, e02, e11, e12, e22, m00, m01, m02, m11, m12, m22)
+
+
+@njit(**_NJ)
+def _newton_step(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale):
+    """(step, gradient . step, whether exact) at X: Newton's on the exact
+    Hessian where it is positive definite, else on the positive
+    semi-definite model above; step 0 if both are singular."""
+    g0, g1, g2, e00, e01, e02, e11, e12, e22, m00, m01, m02, m11, m12, m22 = _derivatives(
+        x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale)
+    y0, y1, y2, exact = _solve3(e00, e01, e02, e11, e12, e22, g0, g1, g2)
+    if not exact:
+        # the model is singular along a ray when one observation carries all
+        # the weight (linf's largest error): add a growing ridge
+        ridge = 0.0
+        tr = (m00 + m11 + m22) / 3.0
+        for mu in (0.0, 1e-12, 1e-8, 1e-4, 1.0):
+            ridge = mu * tr
+            y0, y1, y2, ok = _solve3(m00 + ridge, m01, m02, m11 + ridge, m12, m22 + ridge,
+                                     g0, g1, g2)
+            if ok:
+                break
+    return y0, y1, y2, g0 * y0 + g1 * y1 + g2 * y2, exact
+
+
+@njit(**_NJ)
+def _descend(x, s, e, inlier, dirs, centres, kind, p, scale, iters, size, f=-1.0):
+    """Newton steps with Armijo backtracking from x (3,), in place. Returns
+    (the criterion at the end, whether it converged: no decrease left, or a
+    step below 1e-13 of the track's size). f: the criterion at x if known."""
+    if f < 0:
+        f, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, kind, p, scale)
+    for _ in range(iters):
+        y0, y1, y2, gd, exact = _newton_step(x[0], x[1], x[2], s, e, inlier, dirs, centres, kind,
+                                             p, scale)
+        if not gd < 0:
+            return f, gd == 0
+        t, moved = 1.0, False
+        for _ in range(40):
+            f1, _ = _criterion(x[0] + t * y0, x[1] + t * y1, x[2] + t * y2, s, e, inlier, dirs,
+                               centres, kind, p, scale)
+            if f1 <= f + 1e-4 * t * gd:
+                moved = True
+                break
+            t *= 0.5
+        if not moved:
+            return f, abs(y0) + abs(y1) + abs(y2) <= 1e-10 * size
+        x[0] += t * y0
+        x[1] += t * y1
+        x[2] += t * y2
+        done = f - f1 <= 1e-15 * f or t * (abs(y0) + abs(y1) + abs(y2)) <= 1e-13 * size
+        f = f1
+        if done:
+            return f, True
+    return f, False
+
+
+@njit(**_NJ)
+def _on_ray(x, j, s, e, inlier, dirs, centres, size):
+    """l1 restricted to the ray of observation j (where theta_j = 0), from
+    x's projection onto it: 1D Newton on the other observations' sum, x
+    set to the result. Returns (whether that point is the 3D optimum, the
+    component of the others' gradient normal to the ray (3), the criterion
+    there): optimal iff
+    that component is at most 1/n_j long, since theta_j's subdifferential on
+    its ray is the disc of that radius normal to it."""
+    d0, d1, d2 = dirs[j, 0], dirs[j, 1], dirs[j, 2]
+    c0, c1, c2 = centres[j, 0], centres[j, 1], centres[j, 2]
+    lam = d0 * (x[0] - c0) + d1 * (x[1] - c1) + d2 * (x[2] - c2)
+    gp = np.zeros(3)
+    if not lam > 0:
+        return False, gp, np.inf
+    f, _ = _criterion(c0 + lam * d0, c1 + lam * d1, c2 + lam * d2, s, e, inlier, dirs, centres,
+                      0, 1.0, _KINK, j)
+    for _ in range(30):
+        r = _derivatives(c0 + lam * d0, c1 + lam * d1, c2 + lam * d2, s, e, inlier, dirs,
+                         centres, 0, 1.0, _KINK, j)
+        f1 = r[0] * d0 + r[1] * d1 + r[2] * d2
+        f2 = (r[3] * d0 * d0 + r[6] * d1 * d1 + r[8] * d2 * d2
+              + 2.0 * (r[4] * d0 * d1 + r[5] * d0 * d2 + r[7] * d1 * d2))
+        if not f2 > 0:
+            f2 = (r[9] * d0 * d0 + r[12] * d1 * d1 + r[14] * d2 * d2
+                  + 2.0 * (r[10] * d0 * d1 + r[11] * d0 * d2 + r[13] * d1 * d2))
+        if not f2 > 0 or f1 == 0:
+            break
+        step, t, moved = -f1 / f2, 1.0, False
+        for _ in range(40):
+            y = lam + t * step
+            if y > 0:
+                fy, _ = _criterion(c0 + y * d0, c1 + y * d1, c2 + y * d2, s, e, inlier, dirs,
+                                   centres, 0, 1.0, _KINK, j)
+                if fy <= f + 1e-4 * t * step * f1:
+                    moved = True
+                    break
+            t *= 0.5
+        if not moved:
+            break
+        lam += t * step
+        done = f - fy <= 1e-15 * f or abs(t * step) <= 1e-13 * size
+        f = fy
+        if done:
+            break
+    x[0], x[1], x[2] = c0 + lam * d0, c1 + lam * d1, c2 + lam * d2
+    r = _derivatives(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK, j)
+    gd = r[0] * d0 + r[1] * d1 + r[2] * d2
+    gp[0], gp[1], gp[2] = r[0] - gd * d0, r[1] - gd * d1, r[2] - gd * d2
+    # theta_j = 0 on the ray: its smoothed term is the kink's 1e-12
+    return math.sqrt(gp[0] ** 2 + gp[1] ** 2 + gp[2] ** 2) * lam <= 1.0, gp, f + _KINK
+
+
+@njit(**_NJ)
+def _nearest_ray(x, s, e, inlier, dirs, centres):
+    """(row, angle) of the inlier whose ray passes closest in angle to x."""
+    j, best = -1, np.inf
+    for o in range(s, e):
+        if inlier[o]:
+            th = _obs_error(x, dirs[o], centres[o])
+            if th < best:
+                j, best = o, th
+    return j, best
+
+
+@njit(**_NJ)
+def _ray_gradient(x, j, s, e, inlier, dirs, centres):
+    """(|component normal to ray j of the others' gradient| n_j, that
+    component (3)) at x's projection onto the ray: <= 1 where the point on
+    the ray is a minimum of l1 in 3D."""
+    d = dirs[j]
+    lam = d[0] * (x[0] - centres[j, 0]) + d[1] * (x[1] - centres[j, 1]) + d[2] * (x[2] - centres[j, 2])
+    gp = np.zeros(3)
+    if not lam > 0:
+        return np.inf, gp
+    y = centres[j] + lam * d
+    r = _derivatives(y[0], y[1], y[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK, j)
+    gd = r[0] * d[0] + r[1] * d[1] + r[2] * d[2]
+    gp[0], gp[1], gp[2] = r[0] - gd * d[0], r[1] - gd * d[1], r[2] - gd * d[2]
+    return math.sqrt(gp[0] ** 2 + gp[1] ** 2 + gp[2] ** 2) * lam, gp
+
+
+@njit(**_NJ)
+def _leave_ray(x, j, gp, step, f, s, e, inlier, dirs, centres):
+    """Step x, on ray j where l1 is not minimal, off the ray against gp
+    (the others' gradient normal to it) by `step` rad, halved until the sum
+    falls from f: far enough from the kink for Newton's model of the smooth
+    sum to hold (within 1e-12 rad of the ray its curvature is ~1e12).
+    Returns the criterion at x."""
+    gn = math.sqrt(gp[0] ** 2 + gp[1] ** 2 + gp[2] ** 2)
+    v = math.sqrt(((x - centres[j]) ** 2).sum())
+    if not gn > 0 or not v > 0:
+        return f
+    t = step * v / gn
+    for _ in range(40):
+        y0, y1, y2 = x[0] - t * gp[0], x[1] - t * gp[1], x[2] - t * gp[2]
+        f1, _ = _criterion(y0, y1, y2, s, e, inlier, dirs, centres, 0, 1.0, _KINK)
+        if f1 < f:
+            x[0], x[1], x[2] = y0, y1, y2
+            return f1
+        t *= 0.5
+    return f
+
+
+@njit(**_NJ)
+def _descend_l1(x, s, e, inlier, dirs, centres, size, n_in):
+    """The sum of angular errors minimised from x, in place. Its minimum is
+    either smooth (gradient 0) or on one observation's ray (a kink: with two
+    views always, with more about a quarter of the time). Each round looks
+    at the ray x is nearest to: where the others' gradient normal to it is
+    short enough for its best point to be the optimum, that point is found
+    exactly (`_on_ray`); otherwise x leaves the ray if on it (`_leave_ray`,
+    by a thousandth of the mean error) and takes up to 3 Newton steps on the smooth sum (sqrt(theta^2 + 1e-24)
+    per term)."""
+    f, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK)
+    tried = -1
+    for rnd in range(10):
+        j, th = _nearest_ray(x, s, e, inlier, dirs, centres)
+        if j < 0:
+            return
+        ratio, gp = _ray_gradient(x, j, s, e, inlier, dirs, centres)
+        if j != tried and ratio <= 2.0:
+            tried = j
+            xr = x.copy()
+            optimal, gp, fr = _on_ray(xr, j, s, e, inlier, dirs, centres, size)
+            if fr <= f:
+                x[:] = xr
+                f, th = fr, 0.0
+                if optimal:
+                    return
+        if th < 1e-9:
+            f = _leave_ray(x, j, gp, 1e-3 * f / n_in, f, s, e, inlier, dirs, centres)
+        f, converged = _descend(x, s, e, inlier, dirs, centres, 0, 1.0, _KINK, 3, size, f)
+        if converged:   # a smooth minimum
+            return
+
+
+@njit(parallel=True, **_NJ)
+def _refine_angular(X, ptr, inlier, dirs, centres, norm, eps, out, out_err, out_take):
+    """Each track's point polished over its inliers in the method's criterion
+    (norm 0 l1, 1 l2, 2 linf; see above). A track takes the polished point
+    (out_take) only if its criterion fell and no inlier left eps; out_err
+    holds every observation's angular error against the point kept."""
+    P = np.array(_LINF_P)
+    for k in prange(len(ptr) - 1):
+        s, e = ptr[k], ptr[k + 1]
+        n_in = 0
+        size = 0.0
+        for o in range(s, e):
+            if inlier[o]:
+                n_in += 1
+                size += abs(X[k, 0] - centres[o, 0]) + abs(X[k, 1] - centres[o, 1]) \
+                    + abs(X[k, 2] - centres[o, 2])
+        out_take[k] = False
+        if n_in < 2:
+            continue
+        x = X[k].copy()
+        if norm == 2:
+            _, start = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, 1.0)
+            if not start > 0:
+                continue
+            for p in P:
+                _, scale = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, 1.0)
+                _descend(x, s, e, inlier, dirs, centres, 0, p, scale, 12, size)
+            _, end = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, 1.0)
+        elif norm == 1:
+            start, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 1, 1.0, 1.0)
+            end, _ = _descend(x, s, e, inlier, dirs, centres, 1, 1.0, 1.0, 30, size)
+        else:
+            start, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK)
+            _descend_l1(x, s, e, inlier, dirs, centres, size, n_in)
+            end, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK)
+        take = end < start and np.isfinite(x).all()
+        for o in range(s, e):
+            if inlier[o] and not _obs_error(x, dirs[o], centres[o]) <= eps:
+                take = False
+        out_take[k] = take
+        if take:
+            out[k] = x
+            for o in range(s, e):
+                out_err[o] = _obs_error(x, dirs[o], centres[o])
+
+
+# --- exact reprojection least squares ------------------------------------------
+#
+# The first-order metric (`cameras.pixel_metric`) linearises each camera
+# model once, at the observed ray. Where the model bends fast (strong radial
+# distortion) its optimum stops short of the exact one, so `refine=
+# "reprojection"` follows it with Gauss-Newton steps on the exact pixel
+# residuals, re-linearised at the current point through the camera model
+# itself (forward differences in the camera frame). A step is kept per track
+# only where it lowers the exact sum of squares.
+
+@njit(parallel=True, **_NJ)
+def _gauss_newton(X, tptr, tracks, r, J, out):
+    """out[k] = X[k] + the Gauss-Newton step of track tracks[i] from its
+    residuals r (n, 2) and world Jacobians J (n, 2, 3), rows tptr[i]:tptr[i+1]."""
+    for i in prange(len(tracks)):
+        k = tracks[i]
+        a = np.zeros((3, 3))
+        b = np.zeros(3)
+        for o in range(tptr[i], tptr[i + 1]):
+            for m in range(2):
+                for u in range(3):
+                    b[u] -= J[o, m, u] * r[o, m]
+                    for w in range(3):
+                        a[u, w] += J[o, m, u] * J[o, m, w]
+        c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[1, 2]
+        c01 = a[1, 2] * a[0, 2] - a[0, 1] * a[2, 2]
+        c02 = a[0, 1] * a[1, 2] - a[1, 1] * a[0, 2]
+        det = a[0, 0] * c00 + a[0, 1] * c01 + a[0, 2] * c02
+        if not abs(det) > 1e-300:
+            out[k] = X[k]
+            continue
+        c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[0, 2]
+        c12 = a[0, 2] * a[0, 1] - a[0, 0] * a[1, 2]
+        c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[0, 1]
+        out[k, 0] = X[k, 0] + (b[0] * c00 + b[1] * c01 + b[2] * c02) / det
+        out[k, 1] = X[k, 1] + (b[0] * c01 + b[1] * c11 + b[2] * c12) / det
+        out[k, 2] = X[k, 2] + (b[0] * c02 + b[1] * c12 + b[2] * c22) / det
+
+
+def _pixels(obs, cameras, X, rows, track, jacobian=False):
+    """Residuals (n, 2) in pixels of observations `rows` against points
+    X[track]; with `jacobian` also d pixels / d X (n, 2, 3), world frame."""
+    from .cameras import project
+    xc = obs.cam_points(X[track], rows)
+    r = np.empty((len(rows), 2))
+    J = np.empty((len(rows), 2, 3)) if jacobian else None
+    for cid, sel in colmap.group(obs.camera_ids[rows]):
+        cam = cameras[cid]
+        p = xc[sel]
+        uv = project(cam, p, check_cheirality=False)
+        r[sel] = uv - obs.xy[rows[sel]]
+        if jacobian:
+            h = 1e-7 * np.linalg.norm(p, axis=1)
+            Jc = np.empty((len(sel), 2, 3))
+            for i in range(3):
+                q = p.copy()
+                q[:, i] += h
+                Jc[:, :, i] = (project(cam, q, check_cheirality=False) - uv) / h[:, None]
+            J[sel] = Jc @ obs.image_R[obs.image_index[rows[sel]]]   # d xc / d X = R
+    r[~np.isfinite(r).all(1)] = np.inf
+    return r, J
+
+
+def exact_reprojection(obs, cameras, X, inlier, iters=4):
+    """Gauss-Newton on the exact reprojection errors of each track's inliers
+    from X (T, 3), in place; returns X. `cameras`: {camera_id: pycolmap.Camera}."""
+    rows = np.flatnonzero(inlier)
+    if not len(rows):
+        return X
+    track = obs.row_track[rows]
+    tracks, first = np.unique(track, return_index=True)
+    tptr = np.append(first, len(rows)).astype(np.int64)
+    T = len(X)
+
+    def cost(r):
+        return np.bincount(track, (r ** 2).sum(1), minlength=T)
+
+    r, J = _pixels(obs, cameras, X, rows, track, jacobian=True)
+    c0 = cost(r)
+    for it in range(iters):
+        Y = X.copy()
+        _gauss_newton(X, tptr, tracks, np.nan_to_num(r), np.nan_to_num(J), Y)
+        r1, J1 = _pixels(obs, cameras, Y, rows, track, jacobian=it + 1 < iters)
+        c1 = cost(r1)
+        better = c1 < c0
+        if not better.any():
+            break
+        X[better] = Y[better]
+        c0 = np.where(better, c1, c0)
+        keep = better[track]
+        r[keep] = r1[keep]
+        if J1 is not None:
+            J[keep] = J1[keep]
+    return X
+
+
 @njit(parallel=True, **_NJ)
 def _track_errors(X, ptr, dirs, centres, out):
     """Angular error of every observation against its own track's point."""
@@ -310,9 +780,25 @@ def _parallax(X, ca, cb):
 HYPOTHESES_PER_CHUNK = 2_000_000   # bounds the memory of the pairwise stage
 
 
+REFINE_MODES = ("angular", "reprojection", "none")
+
+
+def refine_mode(refine):
+    """The refinement named by `refine`: one of REFINE_MODES; True means
+    "angular" and False or None "none" (the boolean of angtri 0.2)."""
+    if refine is True:
+        return "angular"
+    if refine is False or refine is None:
+        return "none"
+    if refine not in REFINE_MODES:
+        raise ValueError(f"refine must be one of {', '.join(REFINE_MODES)}, not {refine!r}")
+    return refine
+
+
 def retriangulate_tracks(obs: Observations, method="l1", max_error=math.radians(2.0),
                          min_parallax=math.radians(1.5), max_pairs=10,
-                         refine=True, metric=None, progress=None) -> TrackResult:
+                         refine="angular", metric=None, progress=None,
+                         cameras=None) -> TrackResult:
     """Retriangulate every track of `obs` from its best two-view hypothesis.
 
     - Hypotheses: up to `max_pairs` pairs per track, widest parallax first
@@ -323,18 +809,24 @@ def retriangulate_tracks(obs: Observations, method="l1", max_error=math.radians(
       (< 90 degrees without max_error). The winner has the most inliers, then
       the lowest cost over them in the method's norm (l1: sum, l2 and
       midpoint: sum of squares, linf: max).
-    - Refine (default): the winner is polished over its inliers by least
-      squares on each ray's tangent-plane (gnomonic) angular error, in the
-      metric `metric` (M, 2, 3) per observation, |G v|^2 / (d.v)^2:
-      `cameras.pixel_metric` makes that the first-order reprojection error in
-      pixels of the observation's own camera model; None uses
-      `cameras.angular_metric` (pure angular, tan^2 of the error). At most
-      3 IRLS steps (it converges to ~1e-9 relative in 3 on our benchmarks).
-      The refined point is kept only if that cost does not grow and no
-      inlier leaves the error threshold.
+    - Refine the winner over its inliers (`refine`, see `refine_mode`):
+      - "angular" (default): to the optimum of the method's own criterion,
+        the multi-view form of the paper's: l1 the sum of angular errors, l2
+        and midpoint the sum of their squared sines, linf the largest
+        (`_refine_angular`).
+      - "reprojection": least squares in pixels of each observation's own
+        camera model: first on the first-order metric `metric` (M, 2, 3),
+        |G v|^2 / (d.v)^2 per observation (`cameras.pixel_metric` of
+        `cameras`, {camera_id: pycolmap.Camera}, when not given), then, with
+        `cameras`, Gauss-Newton on the exact pixel residuals
+        (`exact_reprojection`).
+      - "none": the winning pairwise point itself.
+      A track takes the refined point only if its criterion does not grow
+      and no inlier leaves the error threshold.
     `progress(done, total)` is called after each chunk of tracks.
     """
     import time
+    refine = refine_mode(refine)
     timing = {"pairs": 0.0, "triangulate": 0.0, "score": 0.0}
     T = len(obs.ptr) - 1
     eps = math.pi / 2 if max_error is None else float(max_error)
@@ -368,13 +860,27 @@ def retriangulate_tracks(obs: Observations, method="l1", max_error=math.radians(
     timing["score"] += time.perf_counter() - t0
 
     pairwise = points.copy()
-    if refine:
-        t0 = time.perf_counter()
+    t0 = time.perf_counter()
+    take = np.empty(T, np.bool_)
+    if refine == "angular":
+        _refine_angular(np.nan_to_num(pairwise), obs.ptr, inlier, obs.dirs, obs.centres,
+                        _NORMS[method], eps, points, errors, take)
+    elif refine == "reprojection":
         if metric is None:
-            metric = angular_metric(obs.dirs)
-        take = np.empty(T, np.bool_)
+            if cameras is None:
+                raise ValueError('refine="reprojection" needs the cameras (or a metric)')
+            from .cameras import pixel_metric
+            metric = pixel_metric(cameras, obs)
         _refine(np.nan_to_num(pairwise), obs.ptr, inlier, obs.dirs, obs.centres,
                 np.ascontiguousarray(metric), 3, eps, points, errors, take)
+        if cameras is not None:
+            Z = exact_reprojection(obs, cameras, np.nan_to_num(points), inlier)
+            e = track_errors(Z, obs)
+            ok = kept & ~np.bincount(obs.row_track, inlier & ~(e <= eps), minlength=T).astype(bool)
+            points[ok] = Z[ok]
+            rows = ok[obs.row_track]
+            errors[rows] = e[rows]
+    if refine != "none":
         timing["refine"] = time.perf_counter() - t0
 
     return TrackResult(kept, points, inlier, errors, parallax, reasons, pairwise, timing)
@@ -399,19 +905,18 @@ class Retriangulation:
 
 
 def retriangulate(reconstruction, method="l1", max_error=math.radians(2.0),
-                  min_parallax=math.radians(1.5), refine=True, max_pairs=10,
+                  min_parallax=math.radians(1.5), refine="angular", max_pairs=10,
                   observations=None, progress=None) -> Retriangulation:
     """Retriangulate every track of a `pycolmap.Reconstruction`.
 
     Angles in radians (defaults: COLMAP's 2 degree max error and 1.5 degree
-    min triangulation angle). See `retriangulate_tracks` for the method; the
-    refinement minimises first-order reprojection error (`pixel_metric`).
+    min triangulation angle). See `retriangulate_tracks` for the method and
+    `refine` ("angular", "reprojection" or "none").
     """
-    from .cameras import observations as _observations, pixel_metric
+    from .cameras import observations as _observations
     obs = _observations(reconstruction) if observations is None else observations
-    metric = pixel_metric(reconstruction, obs) if refine else None
-    res = retriangulate_tracks(obs, method, max_error, min_parallax, max_pairs, refine, metric,
-                               progress)
+    res = retriangulate_tracks(obs, method, max_error, min_parallax, max_pairs, refine,
+                               progress=progress, cameras=reconstruction.cameras)
     k = np.flatnonzero(res.kept)
     row_track = obs.row_track
     n_in = np.bincount(row_track, res.inlier, minlength=len(res.kept))

@@ -69,6 +69,18 @@ def _method_options(p, error_of, angle_of):
                    help=f"min triangulation angle{angle_of}, degrees (default: 1.5, as COLMAP)")
 
 
+def _refine_options(p):
+    """--refine (and --no-refine, its 0.2 spelling of `none`)."""
+    p.add_argument("--refine", choices=("angular", "reprojection", "none"), default="angular",
+                   help="polish each point over its inlier observations: angular (default): to the "
+                   "optimum of the method's own criterion over all of them (l1 the sum of angular "
+                   "errors, l2 and midpoint the sum of their squared sines, linf the largest); "
+                   "reprojection: least squares in pixels of each camera model, exact (for bundle "
+                   "adjustment next); none: the best pair's point itself")
+    p.add_argument("--no-refine", dest="refine", action="store_const", const="none",
+                   help="same as --refine none")
+
+
 def _matcher_options(p):
     """Features and matcher options, as `pair` and `triangulate` take them."""
     p.add_argument("--features", choices=("sift", "orb", "akaze", "brisk"), default="sift",
@@ -109,7 +121,7 @@ def build_parser():
     _method_options(r, "an observation", " of a pair")
     r.add_argument("--max-pairs", type=_positive_int, default=10, metavar="N",
                    help="two-view hypotheses per track, widest parallax first (default: 10)")
-    r.add_argument("--no-refine", action="store_true", help="keep the pure pairwise point (no multi-view refinement)")
+    _refine_options(r)
     r.add_argument("--images", metavar="DIR", help="image folder: colour points from the images")
 
     q = sub.add_parser("pair", help="match and triangulate two images with known cameras and pose",
@@ -149,7 +161,7 @@ def build_parser():
                    help="observations a point needs (default: 2: two-view tracks are kept)")
     m.add_argument("--max-pairs", type=_positive_int, default=10, metavar="N",
                    help="two-view hypotheses per track, widest parallax first (default: 10)")
-    m.add_argument("--no-refine", action="store_true", help="keep the pure pairwise point")
+    _refine_options(m)
     _matcher_options(m)
     e = sub.add_parser("evaluate", help="reproduce the paper's evaluation (Tables 2 and 3, Fig. 5)",
                        description="Run the synthetic protocol of Lee & Civera Sec. 9 (3 camera "
@@ -188,7 +200,8 @@ def _progress(quiet, total):
 
 def _summary(rep):
     c = rep["counts"]
-    lines = [f"method {rep['method']}: kept {c['kept']} of {c['tracks']} tracks"
+    lines = [f"method {rep['method']}, refine {rep['options']['refine']}: kept {c['kept']} of "
+             f"{c['tracks']} tracks"
              f" ({100 * c['kept'] / max(c['tracks'], 1):.1f}%)"]
     if c["discarded"]:
         lines.append("discarded: " + ", ".join(f"{k} {v}" for k, v in c["discarded"].items()))
@@ -216,7 +229,7 @@ def cmd_retriangulate(a):
     step, close = _progress(a.quiet, 4)
     try:
         rep = run_retriangulate(a.model, a.output, a.method, a.max_error, a.min_parallax,
-                                a.max_pairs, not a.no_refine, a.images, a.overwrite, step)
+                                a.max_pairs, a.refine, a.images, a.overwrite, step)
     finally:
         close()
     if not a.quiet:
@@ -268,10 +281,11 @@ def cmd_triangulate(a):
     from ..multiview import run_triangulate
     rep = run_triangulate(a.model, a.images, a.output, a.pairs, a.method, a.max_error, a.min_parallax,
                           a.min_track_length, a.features, a.max_features, a.epipolar_px, a.ratio,
-                          a.matcher, a.max_pairs, not a.no_refine, a.overwrite, _bars(a.quiet))
+                          a.matcher, a.max_pairs, a.refine, a.overwrite, _bars(a.quiet))
     if not a.quiet:
         c, r = rep["counts"], rep["reprojection_error_px"]
-        print(f"method {rep['method']}: {rep['model']['posed_images']} images, {rep['pairs']['chosen']}; "
+        print(f"method {rep['method']}, refine {rep['options']['refine']}: "
+              f"{rep['model']['posed_images']} images, {rep['pairs']['chosen']}; "
               f"{c['tracks']} tracks, kept {c['kept']} points ({c['observations']} observations)")
         print("matches by stage (all pairs): " + " -> ".join(f"{k} {v}" for k, v in rep["matches_by_stage"].items()))
         if r["mean"] is not None:

@@ -1,0 +1,141 @@
+"""--refine angular | reprojection | none, each against an independent
+optimum of its own criterion: scipy's Nelder-Mead (angular criteria) and
+least_squares with pycolmap's projection (pixels)."""
+import math
+
+import numpy as np
+import pycolmap
+import pytest
+from scipy.optimize import least_squares, minimize
+
+import angtri
+from angtri import tracks
+from angtri.cameras import observations, pixel_metric, project
+from angtri.synthetic import synthetic_model
+
+
+def _angles(obs, k, rows, X):
+    d, c = obs.dirs[rows], obs.centres[rows]
+    v = X - c
+    return np.arctan2(np.linalg.norm(np.cross(d, v), axis=1), (d * v).sum(1))
+
+
+CRITERIA = {"l1": lambda th: th.sum(), "l2": lambda th: (np.sin(th) ** 2).sum(),
+            "midpoint": lambda th: (np.sin(th) ** 2).sum(), "linf": lambda th: th.max()}
+# Relative gaps allowed: Nelder-Mead's own precision here is ~1e-14; l1 is
+# minimised with each term smoothed as sqrt(theta^2 + 1e-24), so within
+# n 1e-12 rad of the sum (~1e-10 of it); linf is the limit of p-norms up to
+# p = 2^22, within ln(n) / 2^22 at worst.
+TOLERANCE = {"l1": 1e-9, "l2": 1e-12, "midpoint": 1e-12, "linf": 1e-6}
+
+
+@pytest.mark.parametrize("kind", ["pinhole", "fisheye"])
+@pytest.mark.parametrize("method", ["l1", "l2", "linf", "midpoint"])
+def test_angular_refine_reaches_the_methods_own_optimum(kind, method):
+    rec, gt = synthetic_model(kind, n_points=120, n_images=7, seed=11)
+    obs = observations(rec)
+    ours = tracks.retriangulate_tracks(obs, method, refine="angular")
+    pairwise = tracks.retriangulate_tracks(obs, method, refine="none")
+    crit = CRITERIA[method]
+    gaps, gains, on_ray = [], [], 0
+    for k in np.flatnonzero(ours.kept)[:20]:
+        rows = np.arange(obs.ptr[k], obs.ptr[k + 1])[ours.inlier[obs.ptr[k]:obs.ptr[k + 1]]]
+        f = lambda X: crit(_angles(obs, k, rows, X))  # noqa: E731
+        best = min(minimize(f, x0, method="Nelder-Mead",
+                            options=dict(xatol=1e-11, fatol=1e-17, maxfev=20000)).fun
+                   for x0 in (pairwise.points[k], ours.points[k]))
+        gaps.append(f(ours.points[k]) / best - 1)
+        gains.append(f(pairwise.points[k]) / best - 1)
+        on_ray += _angles(obs, k, rows, ours.points[k]).min() < 1e-10
+    assert max(gaps) <= TOLERANCE[method], max(gaps)
+    assert np.median(gains) > 1e-3   # the pairwise point is not already the optimum
+    if method == "l1":   # l1's optimum often lies on one ray (a kink): covered here
+        assert on_ray >= 3
+
+
+def test_methods_give_different_clouds():
+    """A new user's check: --method changes the result (with the old pixel
+    refinement the four methods agreed to 1e-11)."""
+    rec, _ = synthetic_model("pinhole", n_points=200, seed=4)
+    obs = observations(rec)
+    pts = {m: angtri.retriangulate(rec, m, observations=obs) for m in angtri.METHODS}
+    for a in pts:
+        for b in pts:
+            if a < b and {a, b} != {"l2", "midpoint"}:
+                common = min(len(pts[a].points), len(pts[b].points))
+                d = np.linalg.norm(pts[a].points[:common] - pts[b].points[:common], axis=1)
+                assert np.median(d) > 1e-4, (a, b)
+    # midpoint refines as l2 (its criterion, the sum of squared sines)
+    np.testing.assert_allclose(pts["midpoint"].points, pts["l2"].points, atol=1e-9)
+
+
+def test_refine_none_is_the_winning_pairs_two_view_point():
+    rec, _ = synthetic_model("fisheye", n_points=80, n_images=5, seed=12)
+    obs = observations(rec)
+    res = tracks.retriangulate_tracks(obs, "l1", refine="none")
+    np.testing.assert_array_equal(res.points, res.pairwise_points)
+    # each kept point is the l1 two-view solution of some pair of its track:
+    # it lies exactly on one of its rays (l1 corrects only the other)
+    for k in np.flatnonzero(res.kept)[:30]:
+        rows = np.arange(obs.ptr[k], obs.ptr[k + 1])
+        assert _angles(obs, k, rows, res.points[k]).min() < 1e-9
+
+
+def _exact_rms(rec, obs, X, inlier, kept, starts):
+    """RMS pixel error of the exact per-track least-squares optimum (scipy,
+    pycolmap's projection), and of the points X, over the inliers."""
+    exact = ours = n = 0.0
+    for k in kept:
+        rows = np.arange(obs.ptr[k], obs.ptr[k + 1])[inlier[obs.ptr[k]:obs.ptr[k + 1]]]
+
+        def r(x):
+            xc = obs.cam_points(np.repeat(x[None], len(rows), 0), rows)
+            out = np.empty((len(rows), 2))
+            for i, o in enumerate(rows):
+                out[i] = project(rec.cameras[int(obs.camera_ids[o])], xc[i:i + 1],
+                                 check_cheirality=False)[0] - obs.xy[o]
+            return out.ravel()
+        exact += min(2 * least_squares(r, x0[k], method="lm", xtol=1e-15, ftol=1e-15,
+                                       gtol=1e-15).cost for x0 in starts)
+        ours += (r(X[k]) ** 2).sum()
+        n += len(rows)
+    return math.sqrt(exact / n), math.sqrt(ours / n)
+
+
+def test_reprojection_refine_is_the_exact_least_squares_with_strong_distortion():
+    """SIMPLE_RADIAL with k1 = -15: the first-order metric alone stops short
+    of the exact optimum; the Gauss-Newton polish on the exact residuals
+    reaches it."""
+    rec, gt = synthetic_model("radial", n_points=300, n_images=6, seed=3)
+    obs = observations(rec)
+    full = tracks.retriangulate_tracks(obs, "l1", refine="reprojection", cameras=rec.cameras)
+    first = tracks.retriangulate_tracks(obs, "l1", refine="reprojection",
+                                        metric=pixel_metric(rec.cameras, obs))
+    kept = np.flatnonzero(full.kept & first.kept)[:150]
+    truth = np.full_like(full.points, np.nan)
+    truth[kept] = [gt[int(obs.point_ids[k])] for k in kept]
+    starts = (full.points, first.points, truth)
+    exact, ours = _exact_rms(rec, obs, full.points, full.inlier, kept, starts)
+    _, first_order = _exact_rms(rec, obs, first.points, full.inlier, kept, starts)
+    assert ours <= exact * (1 + 1e-6), (ours, exact)
+    assert first_order > exact * (1 + 1e-6), (first_order, exact)   # the polish matters here
+
+
+@pytest.mark.realdata
+def test_reprojection_refine_is_exact_on_lund_door(realdata):
+    rec = pycolmap.Reconstruction()
+    rec.read_text(str(realdata / "lund_door_colmap" / "colmap_ground_truth"))
+    obs = observations(rec)
+    res = angtri.retriangulate(rec, refine="reprojection", observations=obs).tracks
+    kept = np.flatnonzero(res.kept)[::200][:100]
+    exact, ours = _exact_rms(rec, obs, res.points, res.inlier, kept, (res.points, res.pairwise_points))
+    assert ours <= exact * (1 + 1e-4), (ours, exact)
+
+
+def test_refine_mode_names():
+    assert tracks.refine_mode(True) == "angular" and tracks.refine_mode(False) == "none"
+    with pytest.raises(ValueError):
+        tracks.refine_mode("pixels")
+    rec, _ = synthetic_model("pinhole", n_points=30, seed=1)
+    with pytest.raises(ValueError):
+        tracks.retriangulate_tracks(observations(rec), refine="reprojection")   # no cameras
