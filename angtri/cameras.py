@@ -145,7 +145,10 @@ def observations(rec: pycolmap.Reconstruction, arrays=None) -> Observations:
     `colmap.track_arrays` of the model's files when the caller has them."""
     a = colmap.model_arrays(rec) if arrays is None else arrays
     image_ids = a["image_ids"]
-    iids, pos = np.unique(image_ids, return_inverse=True)
+    if "image_index" in a:
+        iids, pos = a["image_list"], a["image_index"]
+    else:
+        iids, pos = np.unique(image_ids, return_inverse=True)
     poses = [pose_arrays(rec.images[int(i)].cam_from_world()) for i in iids]
     Ri = np.array([p[0] for p in poses]).reshape(-1, 3, 3)
     ti = np.array([p[1] for p in poses]).reshape(-1, 3)
@@ -166,18 +169,33 @@ def reprojection_errors(rec, obs: Observations, points, track_of=None):
     """Pixel distance between each observation and its track's point projected
     by that image's camera model (NaN where the point does not project).
 
-    points (T, 3) world; track_of (M,) maps rows to points (default: CSR).
-    """
+    rec: a Reconstruction or {camera_id: pycolmap.Camera}; points (T, 3)
+    world; track_of (M,) maps rows to points (default: CSR)."""
+    cameras = getattr(rec, "cameras", rec)
+    X = np.ascontiguousarray(points, dtype=np.float64)
     if track_of is None:
-        track_of = obs.row_track
-    xc = obs.cam_points(np.asarray(points, dtype=np.float64)[track_of])
-    err = np.full(len(xc), np.nan)
+        xc = _to_cam_tracks(obs.image_R, obs.image_t, obs.image_index, obs.ptr, X)
+    else:
+        xc = obs.cam_points(X[track_of])
+    err = np.empty(len(xc))
     for cid, rows in obs.by_camera():
-        rows = rows[np.isfinite(xc[rows]).all(1)]
-        if len(rows):
-            uv = project(rec.cameras[cid], xc[rows])
-            err[rows] = np.sqrt(((uv - obs.xy[rows]) ** 2).sum(1))
+        if len(rows) == len(xc):  # one camera: no gathers
+            rows = slice(None)
+        uv = project(cameras[cid], xc[rows])   # NaN in, NaN out
+        err[rows] = np.hypot(uv[:, 0] - obs.xy[rows, 0], uv[:, 1] - obs.xy[rows, 1])
     return err
+
+
+@njit(parallel=True, cache=True)
+def _to_cam_tracks(R, t, idx, ptr, X):
+    """Each observation's track point X[k] (T, 3) in its image's frame."""
+    out = np.empty((ptr[-1], 3))
+    for k in prange(len(ptr) - 1):
+        for m in range(ptr[k], ptr[k + 1]):
+            j = idx[m]
+            for i in range(3):
+                out[m, i] = R[j, i, 0] * X[k, 0] + R[j, i, 1] * X[k, 1] + R[j, i, 2] * X[k, 2] + t[j, i]
+    return out
 
 
 @njit(parallel=True, cache=True)

@@ -366,15 +366,53 @@ def read_files(path) -> dict:
     return {"format": fmt, "cameras": cams, "images": imgs, "points3D": pts}
 
 
-def read_model(path, need_points=True, with_arrays=False):
+class Model:
+    """The cameras and image poses of a model as `read_files` parsed them,
+    in the shape the pipeline asks of a `pycolmap.Reconstruction` (cameras
+    {id: pycolmap.Camera}, images {id: .name, .camera_id, .cam_from_world()},
+    num_images, num_cameras), without pycolmap parsing the files again."""
+
+    def __init__(self, files):
+        self.cameras = {}
+        for cid, (mid, w, h, params) in files["cameras"].items():
+            cam = pycolmap.Camera.create_from_model_name(cid, CAMERA_MODELS[mid][0], 1.0, int(w), int(h))
+            cam.params = params
+            self.cameras[cid] = cam
+        self.images = {iid: _Image(v[3], v[2], v[0], v[1]) for iid, v in files["images"].items()}
+
+    def num_images(self):
+        return len(self.images)
+
+    num_reg_images = num_images   # images.bin holds registered images only
+
+    def num_cameras(self):
+        return len(self.cameras)
+
+
+class _Image:
+    def __init__(self, name, camera_id, q, t):
+        self.name, self.camera_id, self._q, self._t = name, camera_id, q, t
+
+    def cam_from_world(self):
+        """As COLMAP reads it: the quaternion (w, x, y, z) normalised."""
+        q = self._q / np.linalg.norm(self._q)
+        return pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])), self._t)
+
+
+def read_model(path, need_points=True, with_arrays=False, light=False):
     """A validated `pycolmap.Reconstruction` from a binary or text model
-    folder; with_arrays: (reconstruction, `track_arrays` of its files)."""
+    folder; with_arrays: (reconstruction, `track_arrays` of its files);
+    light: a `Model` of the files instead of a Reconstruction (cameras and
+    poses only, no second parse)."""
     path = Path(path)
     files = read_files(path)
     if need_points and len(files["points3D"][0]) == 0:
         raise ModelError(f"{path}: the model has no 3D points to retriangulate")
     if not files["images"]:
         raise ModelError(f"{path}: the model has no images")
+    if light:
+        rec = Model(files)
+        return (rec, {**track_arrays(files), "files": files}) if with_arrays else rec
     rec = pycolmap.Reconstruction()
     try:
         rec.read(str(path))
@@ -452,7 +490,8 @@ def track_arrays(files) -> dict:
     """The tracks and keypoints of a `read_files` result as arrays, points
     sorted by id: point_ids (T,) uint64, xyz (T, 3), rgb (T, 3) uint8, ptr
     (T+1,) CSR offsets, image_ids, point2D_idx (M,) int64 and xy (M, 2) of
-    each track element."""
+    each track element, image_index (M,) its image's row in image_list (the
+    model's image ids, sorted)."""
     ids, xyz, rgb, ptr, el = files["points3D"]
     order = np.argsort(ids, kind="stable")
     L = np.diff(ptr)[order]
@@ -465,9 +504,10 @@ def track_arrays(files) -> dict:
     all_xy = np.concatenate([imgs[i][4] for i in iids] + [np.empty((0, 2))])
     image_ids = el[:, 0].astype(np.int64)
     p2d = el[:, 1].astype(np.int64)
-    xy = all_xy[first[np.searchsorted(iids, image_ids)] + p2d] if len(el) else np.empty((0, 2))
+    index = np.searchsorted(iids, image_ids)
+    xy = all_xy[first[index] + p2d] if len(el) else np.empty((0, 2))
     return dict(point_ids=ids[order], xyz=xyz[order], rgb=rgb[order], ptr=new_ptr,
-                image_ids=image_ids, point2D_idx=p2d, xy=xy)
+                image_ids=image_ids, point2D_idx=p2d, xy=xy, image_list=iids, image_index=index)
 
 
 def model_arrays(rec: pycolmap.Reconstruction) -> dict:
@@ -481,8 +521,17 @@ def model_arrays(rec: pycolmap.Reconstruction) -> dict:
 
 def group(keys):
     """(key, rows) for each distinct key of an integer array, in key order."""
-    if len(keys) and keys.min() == keys.max():
-        return [(int(keys[0]), np.arange(len(keys)))]
+    if not len(keys):
+        return []
+    lo, hi = int(keys.min()), int(keys.max())
+    if lo == hi:
+        return [(lo, np.arange(len(keys)))]
+    if hi - lo < 65536:   # numpy's stable sort of 16-bit keys is a radix sort
+        k = (keys - lo).astype(np.uint16)
+        order = np.argsort(k, kind="stable")
+        count = np.bincount(k, minlength=hi - lo + 1)
+        bounds = np.concatenate([[0], np.cumsum(count)])
+        return [(lo + int(v), order[bounds[v]:bounds[v + 1]]) for v in np.flatnonzero(count)]
     order = np.argsort(keys, kind="stable")
     uniq, start = np.unique(keys[order], return_index=True)
     bounds = np.append(start, len(keys))

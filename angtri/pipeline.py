@@ -76,7 +76,7 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     step("reading model")
     inputs = (model_dir, images)
     export.check_target(output, overwrite, inputs)
-    rec, arrays = colmap.read_model(model_dir, with_arrays=True)
+    rec, arrays = colmap.read_model(model_dir, with_arrays=True, light=True)
     files, missing = image_files(rec, images) if images is not None else ({}, [])
     timing["read"] = time.perf_counter() - t
 

@@ -31,8 +31,15 @@ def stats(values):
     v = v[np.isfinite(v)]
     if v.size == 0:
         return {"mean": None, "median": None, "p90": None, "max": None, "n": 0}
-    return {"mean": float(v.mean()), "median": float(np.median(v)),
-            "p90": float(np.percentile(v, 90)), "max": float(v.max()), "n": int(v.size)}
+    # median and 90th percentile (linear interpolation, as numpy's) from one partition
+    n = v.size
+    ks = sorted({(n - 1) // 2, n // 2, int(np.floor(0.9 * (n - 1))), min(n - 1, int(np.floor(0.9 * (n - 1))) + 1)})
+    part = np.partition(v, ks)
+    h = 0.9 * (n - 1)
+    lo = int(np.floor(h))
+    p90 = part[lo] + (h - lo) * (part[min(n - 1, lo + 1)] - part[lo])
+    return {"mean": float(v.mean()), "median": float(0.5 * (part[(n - 1) // 2] + part[n // 2])),
+            "p90": float(p90), "max": float(v.max()), "n": int(n)}
 
 
 def run_info(options):
@@ -118,22 +125,24 @@ def hist_svg(series, title, xlabel, integer=False, clip_percentile=99.5):
     """Histogram of one or more (label, values) series, drawn as outlines so
     that overlapping series all stay visible. Values beyond the
     `clip_percentile` of the data go into the last bin, and the plot says so.
-    `integer`: one bin per whole number (track lengths)."""
+    `integer`: one bin per whole number (track lengths). Beyond a million
+    values the clipping percentile is taken on an even subsample of them."""
     finite = [(lab, np.asarray(v, dtype=np.float64)[np.isfinite(np.asarray(v, dtype=np.float64))])
               for lab, v in series]
     allv = np.concatenate([v for _, v in finite] + [np.empty(0)])
     if allv.size == 0:
         return empty_svg(title, "no values")
     note = None
+    sample = allv[::-(-allv.size // 1_000_000)]
     if integer:
         lo, hi = int(allv.min()), int(allv.max())
         if hi - lo > 80:
-            hi = int(np.percentile(allv, clip_percentile))
+            hi = int(np.percentile(sample, clip_percentile))
             note = f"values above {hi} counted at {hi} ({clip_percentile}th percentile)"
         edges = np.arange(lo - 0.5, hi + 1.5)
     else:
         lo = min(0.0, float(allv.min()))
-        hi = float(np.percentile(allv, clip_percentile))
+        hi = float(np.percentile(sample, clip_percentile))
         if hi < allv.max():
             note = f"values above {hi:.3g} counted in the last bin ({clip_percentile}th percentile)"
         if not hi > lo:

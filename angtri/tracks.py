@@ -22,6 +22,44 @@ def _pair_cap(L, max_pairs):
     return min(L * (L - 1) // 2, max_pairs)
 
 
+SPREAD_RAYS = 24   # tracks longer than this pick their pairs among this many spread rays
+
+
+@njit(**_NJ)
+def _spread(dirs, s, L, m):
+    """Local indices of m of the L rays dirs[s:s+L], well spread: the ray
+    farthest from their mean direction first, then each time the ray whose
+    smallest angle to those chosen is largest (farthest-point sampling,
+    O(L m)). The widest pairs of a track are among its extreme rays."""
+    c0 = c1 = c2 = 0.0
+    for i in range(L):
+        c0 += dirs[s + i, 0]
+        c1 += dirs[s + i, 1]
+        c2 += dirs[s + i, 2]
+    nearest = np.empty(L)   # largest cosine to a chosen ray
+    first, low = 0, np.inf
+    for i in range(L):
+        cm = dirs[s + i, 0] * c0 + dirs[s + i, 1] * c1 + dirs[s + i, 2] * c2
+        if cm < low:
+            first, low = i, cm
+    out = np.empty(m, np.int64)
+    out[0] = first
+    for i in range(L):
+        nearest[i] = dirs[s + i, 0] * dirs[s + first, 0] + dirs[s + i, 1] * dirs[s + first, 1] \
+            + dirs[s + i, 2] * dirs[s + first, 2]
+    nearest[first] = np.inf
+    for q in range(1, m):
+        nxt = np.argmin(nearest)
+        out[q] = nxt
+        nearest[nxt] = np.inf
+        for i in range(L):
+            if nearest[i] < np.inf:
+                cs = dirs[s + i, 0] * dirs[s + nxt, 0] + dirs[s + i, 1] * dirs[s + nxt, 1] \
+                    + dirs[s + i, 2] * dirs[s + nxt, 2]
+                nearest[i] = max(nearest[i], cs)
+    return np.sort(out)
+
+
 @njit(parallel=True, **_NJ)
 def _select_pairs(ptr, dirs, max_pairs, offsets, out_a, out_b, out_track):
     """Widest-parallax pairs of each track, deterministic.
@@ -30,21 +68,31 @@ def _select_pairs(ptr, dirs, max_pairs, offsets, out_a, out_b, out_track):
     ties by index). When a track has more pairs than `max_pairs`, a first
     pass lets each observation take part in at most max(2, ceil(2K/L)) pairs,
     so that one outlying ray cannot fill every slot; a second pass fills any
-    remaining slots from the same ranking.
+    remaining slots from the same ranking. A track longer than SPREAD_RAYS
+    ranks only the pairs among `_spread` rays (at least SPREAD_RAYS, more
+    if max_pairs needs them), not all L(L-1)/2.
     """
     for k in prange(len(ptr) - 1):
         s, L = ptr[k], ptr[k + 1] - ptr[k]
         K = _pair_cap(L, max_pairs)
         if K == 0:
             continue
-        P = L * (L - 1) // 2
+        if L > SPREAD_RAYS:
+            m = SPREAD_RAYS
+            while m * (m - 1) // 2 < 2 * K and m < L:
+                m += 1
+            rays = _spread(dirs, s, L, m)
+        else:
+            rays = np.arange(L)
+        n = len(rays)
+        P = n * (n - 1) // 2
         cosines = np.empty(P)
         ia = np.empty(P, np.int64)
         ib = np.empty(P, np.int64)
         q = 0
-        for i in range(L):
-            for j in range(i + 1, L):
-                d0, d1 = dirs[s + i], dirs[s + j]
+        for i in range(n):
+            for j in range(i + 1, n):
+                d0, d1 = dirs[s + rays[i]], dirs[s + rays[j]]
                 cosines[q] = d0[0] * d1[0] + d0[1] * d1[1] + d0[2] * d1[2]
                 ia[q], ib[q] = i, j
                 q += 1
@@ -52,16 +100,16 @@ def _select_pairs(ptr, dirs, max_pairs, offsets, out_a, out_b, out_track):
         o = offsets[k]
         if K == P:
             for q in range(P):
-                out_a[o + q], out_b[o + q] = s + ia[order[q]], s + ib[order[q]]
+                out_a[o + q], out_b[o + q] = s + rays[ia[order[q]]], s + rays[ib[order[q]]]
                 out_track[o + q] = k
             continue
-        cap = max(2, (2 * K + L - 1) // L)
-        used = np.zeros(L, np.int64)
+        cap = max(2, (2 * K + n - 1) // n)
+        used = np.zeros(n, np.int64)
         taken = np.zeros(P, np.bool_)
-        n = 0
+        c = 0
         for rnd in range(2):
             for q in range(P):
-                if n == K:
+                if c == K:
                     break
                 p = order[q]
                 if taken[p] or (rnd == 0 and (used[ia[p]] >= cap or used[ib[p]] >= cap)):
@@ -69,9 +117,9 @@ def _select_pairs(ptr, dirs, max_pairs, offsets, out_a, out_b, out_track):
                 taken[p] = True
                 used[ia[p]] += 1
                 used[ib[p]] += 1
-                out_a[o + n], out_b[o + n] = s + ia[p], s + ib[p]
-                out_track[o + n] = k
-                n += 1
+                out_a[o + c], out_b[o + c] = s + rays[ia[p]], s + rays[ib[p]]
+                out_track[o + c] = k
+                c += 1
 
 
 @njit(**_NJ)
@@ -295,16 +343,20 @@ def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-
         w1 = d2 * v0 - d0 * v2
         w2 = d0 * v1 - d1 * v0
         sn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-        th = math.atan2(sn, a)
         # rho' (r1), rho'' (r2); the model: m (I - v v^T / n^2) / n^2 + b g g^T
         if kind == 1:
             r1, r2 = 2.0 * sn * a / n2, 2.0 * (a * a - sn * sn) / n2
             m, b = 2.0, 0.0
         elif p == 1.0:
+            # rho' = theta / sqrt(theta^2 + k^2) and rho'' = k^2 / (...)^3 only
+            # depend on theta where it is near k (1e-12), and there sin theta
+            # = theta to 1e-24: no atan2 in front of the camera
+            th = sn / math.sqrt(n2) if a > 0 else math.atan2(sn, a)
             rk = math.sqrt(th * th + scale * scale)
             r1, r2 = th / rk, scale * scale / (rk * rk * rk)
             m, b = 1.0 / rk, 0.0
         else:
+            th = math.atan2(sn, a)
             r1 = p * (th / scale) ** (p - 1.0) / scale
             m = p * (th / scale) ** (p - 2.0) / (scale * scale)
             r2 = (p - 1.0) * m
@@ -349,6 +401,18 @@ def _newton_step(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale):
         x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale)
     y0, y1, y2, exact = _solve3(e00, e01, e02, e11, e12, e22, g0, g1, g2)
     if not exact:
+        # indefinite (angles are not convex in depth): the exact Hessian with
+        # the smallest ridge that makes it positive definite, as in
+        # Levenberg-Marquardt; the model (which near a ray has the kink's
+        # 1/theta curvature in every direction normal to it) only after
+        tr = abs(e00) + abs(e11) + abs(e22)
+        for mu in (1e-9, 1e-7, 1e-5, 1e-3, 1e-1):
+            ridge = mu * tr
+            y0, y1, y2, ok = _solve3(e00 + ridge, e01, e02, e11 + ridge, e12, e22 + ridge,
+                                     g0, g1, g2)
+            if ok:
+                return y0, y1, y2, g0 * y0 + g1 * y1 + g2 * y2, False
+    if not exact:
         # the model is singular along a ray when one observation carries all
         # the weight (linf's largest error): add a growing ridge
         ridge = 0.0
@@ -384,6 +448,15 @@ def _descend(x, s, e, inlier, dirs, centres, kind, p, scale, iters, size, f=-1.0
             t *= 0.5
         if not moved:
             return f, abs(y0) + abs(y1) + abs(y2) <= 1e-10 * size
+        if t == 1.0 and not exact:
+            # a regularised step may be far too short along a flat valley
+            # (the depth of a low-parallax track): expand while it pays
+            for _ in range(12):
+                f2, _ = _criterion(x[0] + 2 * t * y0, x[1] + 2 * t * y1, x[2] + 2 * t * y2, s, e,
+                                   inlier, dirs, centres, kind, p, scale)
+                if not f2 < f1:
+                    break
+                t, f1 = 2 * t, f2
         x[0] += t * y0
         x[1] += t * y1
         x[2] += t * y2
@@ -478,24 +551,32 @@ def _ray_gradient(x, j, s, e, inlier, dirs, centres):
 
 @njit(**_NJ)
 def _leave_ray(x, j, gp, step, f, s, e, inlier, dirs, centres):
-    """Step x, on ray j where l1 is not minimal, off the ray against gp
-    (the others' gradient normal to it) by `step` rad, halved until the sum
-    falls from f: far enough from the kink for Newton's model of the smooth
-    sum to hold (within 1e-12 rad of the ray its curvature is ~1e12).
-    Returns the criterion at x."""
+    """Step x, on ray j where l1 is not minimal, off the ray against gp (the
+    others' gradient normal to it), to the best of the distances `step` rad
+    x 2^k: doubled while the sum falls from f, halved until it does. Newton
+    cannot do this from the ray: there theta_j's curvature normal to the ray
+    is ~1/theta_j, so its steps would grow the distance by a few percent
+    each. Returns the criterion at x."""
     gn = math.sqrt(gp[0] ** 2 + gp[1] ** 2 + gp[2] ** 2)
     v = math.sqrt(((x - centres[j]) ** 2).sum())
     if not gn > 0 or not v > 0:
         return f
     t = step * v / gn
-    for _ in range(40):
-        y0, y1, y2 = x[0] - t * gp[0], x[1] - t * gp[1], x[2] - t * gp[2]
-        f1, _ = _criterion(y0, y1, y2, s, e, inlier, dirs, centres, 0, 1.0, _KINK)
-        if f1 < f:
-            x[0], x[1], x[2] = y0, y1, y2
-            return f1
-        t *= 0.5
-    return f
+    best, fb = 0.0, f
+    for _ in range(60):
+        f1, _ = _criterion(x[0] - t * gp[0], x[1] - t * gp[1], x[2] - t * gp[2], s, e, inlier, dirs,
+                           centres, 0, 1.0, _KINK)
+        if f1 < fb:
+            best, fb = t, f1
+            t *= 2.0
+        elif best > 0:
+            break
+        else:
+            t *= 0.5
+    x[0] -= best * gp[0]
+    x[1] -= best * gp[1]
+    x[2] -= best * gp[2]
+    return fb
 
 
 @njit(**_NJ)
@@ -505,8 +586,8 @@ def _descend_l1(x, s, e, inlier, dirs, centres, size, n_in):
     views always, with more about a quarter of the time). Each round looks
     at the ray x is nearest to: where the others' gradient normal to it is
     short enough for its best point to be the optimum, that point is found
-    exactly (`_on_ray`); otherwise x leaves the ray if on it (`_leave_ray`,
-    by a thousandth of the mean error) and takes up to 3 Newton steps on the smooth sum (sqrt(theta^2 + 1e-24)
+    exactly (`_on_ray`); otherwise, if x is on or near the ray (within a
+    thousandth of the mean error), it leaves it (`_leave_ray`), and takes up to 3 Newton steps on the smooth sum (sqrt(theta^2 + 1e-24)
     per term)."""
     f, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK)
     tried = -1
@@ -524,7 +605,7 @@ def _descend_l1(x, s, e, inlier, dirs, centres, size, n_in):
                 f, th = fr, 0.0
                 if optimal:
                     return
-        if th < 1e-9:
+        if th < 1e-3 * f / n_in:   # on or near the ray: Newton would creep away from it
             f = _leave_ray(x, j, gp, 1e-3 * f / n_in, f, s, e, inlier, dirs, centres)
         f, converged = _descend(x, s, e, inlier, dirs, centres, 0, 1.0, _KINK, 3, size, f)
         if converged:   # a smooth minimum

@@ -24,9 +24,10 @@ CRITERIA = {"l1": lambda th: th.sum(), "l2": lambda th: (np.sin(th) ** 2).sum(),
             "midpoint": lambda th: (np.sin(th) ** 2).sum(), "linf": lambda th: th.max()}
 # Relative gaps allowed: Nelder-Mead's own precision here is ~1e-14; l1 is
 # minimised with each term smoothed as sqrt(theta^2 + 1e-24), so within
-# n 1e-12 rad of the sum (~1e-10 of it); linf is the limit of p-norms up to
-# p = 2^22, within ln(n) / 2^22 at worst.
-TOLERANCE = {"l1": 1e-9, "l2": 1e-12, "midpoint": 1e-12, "linf": 1e-6}
+# n 1e-12 rad of the sum (~1e-10 of it), and where its optimum lies a few
+# 1e-10 rad off a ray the iterations may stop ~1e-9 short; linf is the limit
+# of p-norms up to p = 2^22, within ln(n) / 2^22 at worst.
+TOLERANCE = {"l1": 1e-8, "l2": 1e-12, "midpoint": 1e-12, "linf": 1e-6}
 
 
 @pytest.mark.parametrize("kind", ["pinhole", "fisheye"])

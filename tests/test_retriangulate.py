@@ -218,7 +218,11 @@ def test_written_model_equals_pycolmaps_own(tmp_path):
         run_retriangulate(model, tmp_path / kind)
         ours = pycolmap.Reconstruction(str(tmp_path / kind / "sparse"))
         rec = pycolmap.Reconstruction(str(model))
-        ref = angtri.to_reconstruction(rec, angtri.retriangulate(rec))
+        # the same result, computed from the same parse (the refined points
+        # move ~1e-9 with 1e-16 changes of the poses), written by pycolmap
+        light, arrays = angtri.colmap.read_model(model, with_arrays=True, light=True)
+        ref = angtri.to_reconstruction(rec, angtri.retriangulate(
+            light, observations=observations(light, arrays)))
         assert sorted(ours.point3D_ids()) == sorted(ref.point3D_ids())
         for pid in ref.point3D_ids():
             a, b = ours.points3D[pid], ref.points3D[pid]
