@@ -7,6 +7,7 @@ fisheye case pycolmap folds), so every COLMAP camera model works,
 back-facing rays of fisheye and 360-degree cameras included.
 """
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pycolmap
@@ -97,9 +98,10 @@ class Observations:
     def track_lengths(self):
         return np.diff(self.ptr)
 
-    @property
+    @cached_property
     def row_track(self):
-        """(M,) index of the track each observation row belongs to."""
+        """(M,) index of the track each observation row belongs to (computed
+        once: treat as read-only)."""
         return np.repeat(np.arange(len(self.ptr) - 1), self.track_lengths)
 
     def by_camera(self):

@@ -412,7 +412,11 @@ def read_model(path, need_points=True, with_arrays=False, light=False):
         raise ModelError(f"{path}: the model has no images")
     if light:
         rec = Model(files)
-        return (rec, {**track_arrays(files), "files": files}) if with_arrays else rec
+        if not with_arrays:
+            return rec
+        arrays = track_arrays(files)
+        files["points3D"] = None   # in `arrays` now; writers need only cameras and images
+        return rec, {**arrays, "files": files}
     rec = pycolmap.Reconstruction()
     try:
         rec.read(str(path))
@@ -551,46 +555,48 @@ def _cameras_bin(cams):
     return b"".join(out)
 
 
-def _images_bin(imgs, points2D):
-    """points2D: {image_id: (xy (n, 2), point3D_ids (n,) uint64)}."""
-    out = [np.uint64(len(imgs)).tobytes()]
+def _write_images_bin(path, imgs, points2D):
+    """images.bin, streamed image by image (no copy of the whole file in
+    memory). points2D: {image_id: (xy (n, 2), point3D_ids (n,) uint64)}."""
     rec = np.dtype([("xy", "<f8", 2), ("id", "<u8")])
-    for iid in sorted(imgs):
-        q, t, cid, name = imgs[iid][:4]
-        xy, ids = points2D[iid]
-        p = np.empty(len(xy), rec)
-        p["xy"], p["id"] = xy, ids
-        out.append(struct.pack("<I", iid) + np.asarray(q, "<f8").tobytes() + np.asarray(t, "<f8").tobytes()
-                   + struct.pack("<I", cid) + name.encode() + b"\0" + np.uint64(len(xy)).tobytes()
-                   + p.tobytes())
-    return b"".join(out)
+    with open(path, "wb") as f:
+        f.write(np.uint64(len(imgs)).tobytes())
+        for iid in sorted(imgs):
+            q, t, cid, name = imgs[iid][:4]
+            xy, ids = points2D[iid]
+            p = np.empty(len(xy), rec)
+            p["xy"], p["id"] = xy, ids
+            f.write(struct.pack("<I", iid) + np.asarray(q, "<f8").tobytes() + np.asarray(t, "<f8").tobytes()
+                    + struct.pack("<I", cid) + name.encode() + b"\0" + np.uint64(len(xy)).tobytes())
+            f.write(p.data)
 
 
 @njit(cache=True)
-def _fill_points3D(buf, ids, xyz, rgb, err, ptr, el):
-    buf[0:8].view(np.uint64)[0] = len(ids)
+def _fill_points3D(buf, head, el, ptr):
+    """Interleave the 51-byte point records `head` (T, 51) and their track
+    elements `el` (8 bytes each, (M*8,)) into buf after its u64 count."""
     o = 8
-    for k in range(len(ids)):
-        buf[o:o + 8].view(np.uint64)[0] = ids[k]
-        for i in range(3):
-            buf[o + 8 + 8 * i:o + 16 + 8 * i].view(np.float64)[0] = xyz[k, i]
-            buf[o + 32 + i] = rgb[k, i]
-        buf[o + 35:o + 43].view(np.float64)[0] = err[k]
-        L = ptr[k + 1] - ptr[k]
-        buf[o + 43:o + 51].view(np.uint64)[0] = L
+    for k in range(len(head)):
+        buf[o:o + 51] = head[k]
         o += 51
-        for j in range(ptr[k], ptr[k + 1]):
-            buf[o:o + 4].view(np.uint32)[0] = el[j, 0]
-            buf[o + 4:o + 8].view(np.uint32)[0] = el[j, 1]
-            o += 8
+        n = 8 * (ptr[k + 1] - ptr[k])
+        buf[o:o + n] = el[8 * ptr[k]:8 * ptr[k] + n]
+        o += n
+
+
+_POINT3D = np.dtype([("id", "<u8"), ("xyz", "<f8", 3), ("rgb", "u1", 3), ("error", "<f8"),
+                     ("length", "<u8")])   # packed: 51 bytes
 
 
 def _points3D_bin(ids, xyz, rgb, err, ptr, el):
-    buf = np.zeros(8 + 51 * len(ids) + 8 * int(ptr[-1]), np.uint8)
-    _fill_points3D(buf, np.asarray(ids, np.uint64), np.ascontiguousarray(xyz, np.float64),
-                   np.ascontiguousarray(rgb, np.uint8), np.ascontiguousarray(err, np.float64),
-                   np.asarray(ptr, np.int64), np.ascontiguousarray(el, np.uint32))
-    return buf.tobytes()
+    head = np.empty(len(ids), _POINT3D)
+    head["id"], head["xyz"], head["rgb"], head["error"] = ids, xyz, rgb, err
+    head["length"] = np.diff(ptr)
+    buf = np.empty(8 + 51 * len(ids) + 8 * int(ptr[-1]), np.uint8)
+    buf[:8] = np.frombuffer(np.uint64(len(ids)).tobytes(), np.uint8)
+    _fill_points3D(buf, head.view(np.uint8).reshape(-1, 51),
+                   np.ascontiguousarray(el, "<u4").view(np.uint8).reshape(-1), np.asarray(ptr, np.int64))
+    return buf
 
 
 def write_binary(folder, source, files, points2D, points3D):
@@ -604,7 +610,7 @@ def write_binary(folder, source, files, points2D, points3D):
     import tempfile
     folder, source = Path(folder), Path(source)
     (folder / "cameras.bin").write_bytes(_cameras_bin(files["cameras"]))
-    (folder / "images.bin").write_bytes(_images_bin(files["images"], points2D))
+    _write_images_bin(folder / "images.bin", files["images"], points2D)
     (folder / "points3D.bin").write_bytes(_points3D_bin(*points3D))
     if files["format"] == "bin" and (source / "frames.bin").is_file():
         for f in ("rigs.bin", "frames.bin"):

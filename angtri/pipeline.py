@@ -89,6 +89,7 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     timing["retriangulate"] = time.perf_counter() - t
     timing.update({f"retriangulate.{k}": v for k, v in res.tracks.timing_s.items()})
     obs, tr = res.observations, res.tracks
+    obs.rays = None   # not needed from here on: 24 bytes per observation back
 
     t = time.perf_counter()
     step("measuring errors")

@@ -370,7 +370,7 @@ def _write_model(folder, poses, X, rng, sigma=1.0, in_view=None):
         imgs[i + 1] = (q, np.asarray(t, float), 1, f"img_{i:05d}.png")
         points2D[i + 1] = (kps[i], pid[obs_p[i]])
     (folder / "cameras.bin").write_bytes(colmap._cameras_bin(cams))
-    (folder / "images.bin").write_bytes(colmap._images_bin(imgs, points2D))
+    colmap._write_images_bin(folder / "images.bin", imgs, points2D)
     xyz = X[pts] + rng.normal(0, 0.05, (len(pts), 3))
     rgb = np.tile(np.array([200, 120, 40], np.uint8), (len(pts), 1))
     (folder / "points3D.bin").write_bytes(colmap._points3D_bin(

@@ -1,10 +1,17 @@
-"""angtri.retriangulate against pycolmap.estimate_triangulation called track
-by track, in the same process, on a synthetic model of ~1 M observations
-(200 images, ~100 k points, mean track length ~10), and the whole
-`angtri retriangulate` CLI run on that model written to disk (wall time and
-peak memory). Run: make bench"""
+"""`angtri retriangulate` at scale, all in one run (issue 11):
+
+- the CLI's wall time and peak memory on Lund door (73 k observations, when
+  the real data is there), and on synthetic strip models of 1 M and 10 M
+  observations written here by `synthetic.write_strip_model` (nothing stored),
+  against pycolmap's read + write_binary of the same model, timed in the
+  same run;
+- in process, `angtri.retriangulate` against pycolmap.estimate_triangulation
+  called track by track (COLMAP's estimator loop), on short tracks (the 1 M
+  model, ~10 per track) and long ones (`write_orbit_model`: 100-300 per
+  track).
+Run: make bench (ANGTRI_BENCH_10M=0 skips the 10 M model)."""
 import math
-import resource
+import os
 import subprocess
 import sys
 import tempfile
@@ -16,59 +23,99 @@ import numpy as np
 import pycolmap
 
 from angtri import synthetic
-from bench_kernels import best_of  # same folder
+from angtri.cameras import observations
+from angtri.colmap import read_model
+
+REALDATA = Path(os.environ.get("ANGTRI_REALDATA", Path(__file__).resolve().parents[2] / "shared" / "realdata"))
 
 
-def colmap_inputs(rec):
-    """What a track-by-track caller has to gather from the Reconstruction."""
-    cams = {i: rec.cameras[im.camera_id] for i, im in rec.images.items()}
-    poses = {i: im.cam_from_world() for i, im in rec.images.items()}
-    kps = {i: im.points2D for i, im in rec.images.items()}
-    out = []
-    for p in rec.points3D.values():
-        els = p.track.elements
-        out.append((np.array([kps[e.image_id][e.point2D_idx].xy for e in els]),
-                    [poses[e.image_id] for e in els], [cams[e.image_id] for e in els]))
-    return out
+def cli(model, out, *args):
+    """(wall s, peak RSS GiB) of one `angtri retriangulate` run."""
+    t = time.perf_counter()
+    p = subprocess.Popen([sys.executable, "-m", "angtri", "retriangulate", str(model), "-o", str(out),
+                          "-q", *args])
+    _, status, usage = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t
+    if status:
+        raise SystemExit(f"angtri retriangulate {model} failed")
+    return wall, usage.ru_maxrss / 2**20
 
 
-def main(n_points=100_000, n_images=200):
-    rec, _ = synthetic.strip_model(n_points, n_images, seed=0)
-    m = rec.compute_num_observations()
-    print(f"retriangulate: synthetic strip model, {rec.num_reg_images()} images, "
-          f"{rec.num_points3D():,} tracks, {m:,} observations (mean track {m / rec.num_points3D():.1f})")
-    angtri.retriangulate(rec)  # compile / load the kernels
-    ours = best_of(lambda: angtri.retriangulate(rec), 3)
-    ours_nr = best_of(lambda: angtri.retriangulate(rec, refine=False), 3)
+def pycolmap_io(model, tmp):
+    t = time.perf_counter()
+    rec = pycolmap.Reconstruction(str(model))
+    out = Path(tmp) / "pycolmap_out"
+    out.mkdir(exist_ok=True)
+    rec.write_binary(str(out))
+    return time.perf_counter() - t
 
+
+def estimator_loop(rec, obs):
+    """Seconds of COLMAP's estimator over every track, with the gathering
+    of its inputs from the Reconstruction a caller has to do (also alone)."""
     opts = pycolmap.EstimateTriangulationOptions()
     opts.min_tri_angle, opts.ransac.max_error = math.radians(1.5), math.radians(2.0)
     t = time.perf_counter()
-    inputs = colmap_inputs(rec)
+    cams = {i: rec.cameras[im.camera_id] for i, im in rec.images.items()}
+    poses = {i: im.cam_from_world() for i, im in rec.images.items()}
+    kps = {i: im.points2D for i, im in rec.images.items()}
+    inputs = []
+    for p in rec.points3D.values():
+        els = p.track.elements
+        inputs.append((np.array([kps[e.image_id][e.point2D_idx].xy for e in els]),
+                       [poses[e.image_id] for e in els], [cams[e.image_id] for e in els]))
     gather = time.perf_counter() - t
+    t = time.perf_counter()
+    for xy, ps, cs in inputs:
+        pycolmap.estimate_triangulation(xy, ps, cs, opts)
+    return gather + time.perf_counter() - t, time.perf_counter() - t
 
-    def estimate():
-        for xy, poses, cams in inputs:
-            pycolmap.estimate_triangulation(xy, poses, cams, opts)
-    est = best_of(estimate, 2)
-    theirs = gather + est
-    print(f"  angtri.retriangulate (l1, refine)       {ours:6.2f} s")
-    print(f"  angtri.retriangulate (l1, --no-refine)  {ours_nr:6.2f} s")
-    print(f"  estimate_triangulation, track by track  {theirs:6.2f} s "
-          f"(gathering inputs {gather:.2f} s + estimating {est:.2f} s)")
-    print(f"  ratio: {theirs / ours:.2f}x with refine, {theirs / ours_nr:.2f}x without "
-          f"(against the estimator alone: {est / ours:.2f}x, {est / ours_nr:.2f}x)")
 
-    with tempfile.TemporaryDirectory() as tmp:
-        model = Path(tmp) / "model"
-        model.mkdir()
-        rec.write_binary(str(model))
+def in_process(model, label):
+    rec = pycolmap.Reconstruction(str(model))
+    light, arrays = read_model(model, with_arrays=True, light=True)
+    obs = observations(light, arrays)
+    L = np.diff(obs.ptr)
+    angtri.retriangulate(light, observations=obs)   # load the kernels
+    rows = []
+    for refine in ("angular", "none"):
         t = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "angtri.cli.main", "retriangulate", str(model),
-                        "-o", str(Path(tmp) / "out")], check=True, stdout=subprocess.DEVNULL)
-        wall = time.perf_counter() - t
-        peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    print(f"  CLI `angtri retriangulate` on it: {wall:.1f} s wall, peak memory {peak:.0f} MB")
+        angtri.retriangulate(light, refine=refine, observations=obs)
+        rows.append((refine, time.perf_counter() - t))
+    theirs, est = estimator_loop(rec, obs)
+    print(f"  {label}: {len(L):,} tracks, length {L.min()}-{L.max()} (mean {L.mean():.1f}); "
+          f"COLMAP's estimator loop {theirs:.2f} s ({est:.2f} s without gathering its inputs)")
+    for refine, ours in rows:
+        print(f"    angtri.retriangulate, refine {refine:<8} {ours:6.2f} s   "
+              f"{theirs / ours:5.1f}x the loop ({est / ours:.1f}x the estimator alone)")
+
+
+def main():
+    with tempfile.TemporaryDirectory(prefix="angtri-bench-") as tmp:
+        tmp = Path(tmp)
+        models = []
+        lund = REALDATA / "lund_door_colmap" / "colmap_ground_truth"
+        if lund.is_dir():
+            models.append(("Lund door", lund))
+        sizes = [("1 M", 100_000)] + ([("10 M", 1_000_000)] if os.environ.get("ANGTRI_BENCH_10M") != "0" else [])
+        for label, n in sizes:
+            t = time.perf_counter()
+            m = synthetic.write_strip_model(tmp / label.replace(" ", ""), n, 200, seed=0)
+            print(f"wrote the {label} model ({m:,} observations) in {time.perf_counter() - t:.1f} s")
+            models.append((f"strip, {label}", tmp / label.replace(" ", "")))
+        cli(models[0][1], tmp / "warm")   # the kernel cache is warm from here on
+        print("retriangulate CLI (default: l1, refine angular), wall and peak memory; "
+              "pycolmap read + write_binary of the same model in this run:")
+        print(f"  {'model':<16}{'observations':>14}{'CLI wall':>10}{'peak RSS':>10}{'pycolmap':>10}{'ratio':>7}")
+        for label, model in models:
+            n = pycolmap.Reconstruction(str(model)).compute_num_observations()
+            wall, rss = cli(model, tmp / f"out-{label}")
+            io = pycolmap_io(model, tmp)
+            print(f"  {label:<16}{n:>14,}{wall:>9.2f}s{rss:>8.2f}GiB{io:>9.2f}s{wall / io:>6.1f}x")
+        print("in process against COLMAP's estimator, track by track (short and long tracks):")
+        in_process(tmp / "1M", "short tracks (1 M model)")
+        synthetic.write_orbit_model(tmp / "orbit", 2000, 300, seed=0)
+        in_process(tmp / "orbit", "long tracks (orbit model)")
 
 
 if __name__ == "__main__":
