@@ -22,7 +22,7 @@ else:
 # Prefer OpenMP over a too-old TBB (numba warns at every first parallel call).
 os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp workqueue tbb")
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 _LAZY = {"METHODS": "twoview", "Status": "twoview", "Triangulation": "twoview",
          "relative_pose": "twoview", "triangulate": "twoview",

@@ -562,6 +562,15 @@ def _leave_ray(x, j, gp, step, f, s, e, inlier, dirs, centres):
     if not gn > 0 or not v > 0:
         return f
     t = step * v / gn
+    # first guess: the minimum along -gp of the others' quadratic model plus
+    # theta_j's slope 1/n_j (one pass, instead of many doublings)
+    r = _derivatives(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK, j)
+    w0, w1, w2 = -gp[0] / gn, -gp[1] / gn, -gp[2] / gn
+    c = (r[3] * w0 * w0 + r[6] * w1 * w1 + r[8] * w2 * w2
+         + 2.0 * (r[4] * w0 * w1 + r[5] * w0 * w2 + r[7] * w1 * w2))
+    slope = r[0] * w0 + r[1] * w1 + r[2] * w2 + 1.0 / v
+    if c > 0 and slope < 0:
+        t = -slope / c / gn
     best, fb = 0.0, f
     for _ in range(60):
         f1, _ = _criterion(x[0] - t * gp[0], x[1] - t * gp[1], x[2] - t * gp[2], s, e, inlier, dirs,

@@ -99,9 +99,14 @@ def main():
             models.append(("Lund door", lund))
         sizes = [("1 M", 100_000)] + ([("10 M", 1_000_000)] if os.environ.get("ANGTRI_BENCH_10M") != "0" else [])
         for label, n in sizes:
+            # in a child process: this one stays small, so that the CLI
+            # children it forks do not start with (and count) its memory
             t = time.perf_counter()
-            m = synthetic.write_strip_model(tmp / label.replace(" ", ""), n, 200, seed=0)
-            print(f"wrote the {label} model ({m:,} observations) in {time.perf_counter() - t:.1f} s")
+            m = subprocess.run([sys.executable, "-c", "import sys; from angtri import synthetic; print("
+                                "synthetic.write_strip_model(sys.argv[1], int(sys.argv[2]), 200, seed=0))",
+                                str(tmp / label.replace(" ", "")), str(n)],
+                               check=True, capture_output=True, text=True).stdout.strip()
+            print(f"wrote the {label} model ({int(m):,} observations) in {time.perf_counter() - t:.1f} s")
             models.append((f"strip, {label}", tmp / label.replace(" ", "")))
         cli(models[0][1], tmp / "warm")   # the kernel cache is warm from here on
         print("retriangulate CLI (default: l1, refine angular), wall and peak memory; "
