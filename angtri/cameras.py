@@ -6,6 +6,7 @@ from `pycolmap.Camera.cam_ray_from_img` (and `cam_rays` below for the
 fisheye case pycolmap folds), so every COLMAP camera model works,
 back-facing rays of fisheye and 360-degree cameras included.
 """
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -184,8 +185,16 @@ def reprojection_errors(rec, obs: Observations, points, track_of=None):
         if len(rows) == len(xc):  # one camera: no gathers
             rows = slice(None)
         uv = project(cameras[cid], xc[rows])   # NaN in, NaN out
-        err[rows] = np.hypot(uv[:, 0] - obs.xy[rows, 0], uv[:, 1] - obs.xy[rows, 1])
+        err[rows] = _distance(uv, obs.xy[rows])
     return err
+
+
+@njit(parallel=True, cache=True)
+def _distance(a, b):
+    out = np.empty(len(a))
+    for m in prange(len(a)):
+        out[m] = math.hypot(a[m, 0] - b[m, 0], a[m, 1] - b[m, 1])
+    return out
 
 
 @njit(parallel=True, cache=True)

@@ -148,7 +148,10 @@ def hist_svg(series, title, xlabel, integer=False, clip_percentile=99.5):
         if not hi > lo:
             hi = lo + 1.0
         edges = np.linspace(lo, hi, 61)
-    counts = [np.histogram(np.clip(v, edges[0], edges[-1]), edges)[0] for _, v in finite]
+    # values clipped into the range; equal-width bins by range= (numpy's fast
+    # path: a multiply per value, not a binary search)
+    counts = [np.histogram(np.clip(v, edges[0], edges[-1]), len(edges) - 1, (edges[0], edges[-1]))[0]
+              for _, v in finite]
     top = max(int(c.max()) for c in counts) or 1
 
     def body(X, Y):

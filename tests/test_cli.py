@@ -21,9 +21,35 @@ def run(*args, timeout=120):
 def test_help_lists_the_options():
     p = run("retriangulate", "--help")
     assert p.returncode == 0
-    for opt in ("--method", "--max-error", "--min-parallax", "--max-pairs", "--no-refine",
-                "--output", "--overwrite", "--images"):
+    for opt in ("--method", "--max-error", "--min-parallax", "--max-pairs", "--refine",
+                "--no-refine", "--output", "--overwrite", "--images"):
         assert opt in p.stdout
+
+
+def test_method_and_refine_change_the_cloud(tmp_path):
+    """--method decides the result with the default angular refinement, and
+    the report says which refinement ran."""
+    clouds = {}
+    for args in (("--method", "l1"), ("--method", "l2"), ("--method", "l1", "--refine", "none"),
+                 ("--method", "l1", "--refine", "reprojection"), ("--method", "l1", "--no-refine")):
+        out = tmp_path / "-".join(a.strip("-") for a in args)
+        p = run("retriangulate", FIXTURES / "fisheye_model", "-o", out, "-q", *args)
+        assert p.returncode == 0, p.stderr
+        rep = json.loads((out / "report.json").read_text())
+        assert rep["options"]["refine"] == (args[3] if len(args) > 3 else
+                                            "none" if "--no-refine" in args else "angular")
+        rec = pycolmap.Reconstruction(str(out / "sparse"))
+        clouds[args] = {i: rec.points3D[i].xyz for i in rec.point3D_ids()}
+    keys = list(clouds)
+    for a in keys:
+        for b in keys:
+            if a < b and {a, b} != {keys[2], keys[4]}:
+                common = sorted(set(clouds[a]) & set(clouds[b]))
+                d = [np.linalg.norm(clouds[a][i] - clouds[b][i]) for i in common]
+                assert np.median(d) > 1e-4, (a, b)
+    assert clouds[keys[2]].keys() == clouds[keys[4]].keys()   # --no-refine is --refine none
+    p = run("retriangulate", FIXTURES / "fisheye_model", "-o", tmp_path / "bad", "--refine", "pixels")
+    assert p.returncode == 2 and "invalid choice" in p.stderr
 
 
 @pytest.mark.parametrize("kind", ["pinhole", "fisheye", "equirect"])

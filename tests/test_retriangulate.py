@@ -251,3 +251,29 @@ def test_tracks_in_chunks_equal_one_pass(monkeypatch):
     assert seen == sorted(seen) and seen[-1] == len(obs.ptr) - 1 and len(seen) >= 4
     for f in ("kept", "points", "inlier", "errors", "parallax", "reasons"):
         np.testing.assert_array_equal(getattr(whole, f), getattr(parts, f))
+
+
+def test_long_tracks_pick_pairs_among_spread_rays(tmp_path):
+    """Tracks of 100-300 observations: pairs among SPREAD_RAYS rays chosen by
+    farthest-point sampling, not all L(L-1)/2; the widest of them is nearly
+    the widest pair of the whole track (brute force), and no observation
+    fills more than its share of the slots."""
+    import pycolmap
+    from angtri import tracks
+    angtri.synthetic.write_orbit_model(tmp_path, 60, 300, seed=1)
+    rec = pycolmap.Reconstruction(str(tmp_path))
+    obs = observations(rec)
+    a, b, t, _ = _hypotheses(obs, 10)
+    L = obs.track_lengths
+    assert L.min() > tracks.SPREAD_RAYS
+    np.testing.assert_array_equal(np.bincount(t, minlength=len(L)), 10)
+    for k in range(len(L)):
+        d = obs.dirs[obs.ptr[k]:obs.ptr[k + 1]]
+        widest = np.arccos(np.clip(d @ d.T, -1, 1)).max()
+        sel = t == k
+        chosen = np.arccos(np.clip((obs.dirs[a[sel]] * obs.dirs[b[sel]]).sum(1), -1, 1))
+        assert chosen.max() >= 0.97 * widest, (k, chosen.max(), widest)
+        use = np.bincount(np.concatenate([a[sel], b[sel]]) - obs.ptr[k])
+        assert use.max() <= 2
+    r = angtri.retriangulate(rec, observations=obs)
+    assert r.tracks.kept.all()
