@@ -277,3 +277,44 @@ def test_long_tracks_pick_pairs_among_spread_rays(tmp_path):
         assert use.max() <= 2
     r = angtri.retriangulate(rec, observations=obs)
     assert r.tracks.kept.all()
+
+
+def test_light_model_poses_equal_pycolmaps_with_a_rig(tmp_path):
+    """`retriangulate` takes poses from images.bin (colmap.Model, no second
+    parse); with a non-trivial rig they equal pycolmap's composed
+    sensor_from_rig * rig_from_world."""
+    import pycolmap
+    from angtri import colmap
+    from angtri.synthetic import random_rotation
+    rng = np.random.default_rng(0)
+    rec = pycolmap.Reconstruction()
+    for cid in (1, 2):
+        rec.add_camera(pycolmap.Camera.create_from_model_name(cid, "PINHOLE", 500.0, 640, 480))
+    sensor = lambda cid: pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=cid)  # noqa: E731
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(sensor(1))
+    rig.add_sensor(sensor(2), pycolmap.Rigid3d(pycolmap.Rotation3d(random_rotation(rng)),
+                                               np.array([0.3, 0.0, 0.1])))
+    rec.add_rig(rig)
+    for fid in range(1, 4):
+        fr = pycolmap.Frame(frame_id=fid, rig_id=1)
+        fr.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(random_rotation(rng)), rng.normal(size=3))
+        for cid in (1, 2):
+            fr.add_data_id(pycolmap.data_t(sensor_id=sensor(cid), id=2 * fid + cid - 2))
+        rec.add_frame(fr)
+        for cid in (1, 2):
+            im = pycolmap.Image(name=f"im{fid}_{cid}.png", keypoints=np.array([[10.0, 20.0]]),
+                                camera_id=cid, image_id=2 * fid + cid - 2)
+            im.frame_id = fid
+            rec.add_image(im)
+        rec.register_frame(fid)
+    rec.write_binary(str(tmp_path))
+    back = pycolmap.Reconstruction(str(tmp_path))
+    light = colmap.read_model(tmp_path, need_points=False, light=True)
+    assert sorted(light.images) == sorted(back.images) == list(range(1, 7))
+    for i in back.images:
+        assert light.images[i].camera_id == back.images[i].camera_id
+        np.testing.assert_allclose(light.images[i].cam_from_world().matrix(),
+                                   back.images[i].cam_from_world().matrix(), rtol=0, atol=1e-15)
+    assert not np.allclose(back.images[2].cam_from_world().matrix(),
+                           back.images[1].cam_from_world().matrix())   # the rig is not trivial
