@@ -4,6 +4,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numba import njit, prange
 
 from . import colmap, export, report
 from .cameras import observations, reprojection_errors
@@ -157,21 +158,55 @@ def model_points(files, obs, inlier, kept, points, colours, errors):
     """(points2D, points3D) for `colmap.write_binary`: the kept tracks with
     their inlier observations, ids kept; each image's points2D as read, the
     point3D ids of observations no longer in a track cleared."""
+    iids = np.array(sorted(files["images"]), np.int64)
+    n2d = np.array([len(files["images"][i][4]) for i in iids], np.int64)
+    first = np.concatenate([[0], np.cumsum(n2d)]).astype(np.int64)
     is_kept = np.zeros(len(obs.ptr) - 1, bool)
     is_kept[kept] = True
-    track = obs.row_track
-    rows = inlier & is_kept[track]
-    track, img, p2d = track[rows], obs.image_ids[rows], obs.point2D_idx[rows]
-    pid = obs.point_ids[track]
-    points2D = {}
-    for iid, (_, _, _, _, xy, _) in files["images"].items():
-        points2D[iid] = (xy, np.full(len(xy), colmap.INVALID_POINT3D, np.uint64))
-    for iid, r in colmap.group(img):
-        points2D[iid][1][p2d[r]] = pid[r]
-    n_in = np.bincount(track, minlength=len(obs.ptr) - 1)[kept]
-    ptr = np.concatenate([[0], np.cumsum(n_in)]).astype(np.int64)
-    el = np.column_stack([img, p2d]).astype(np.uint32)
-    return points2D, (obs.point_ids[kept], points[kept], colours[kept], errors[kept], ptr, el)
+    pos = np.searchsorted(iids, obs.image_ids) if obs.image_ids.size else obs.image_ids
+    ids2d = np.full(int(first[-1]), colmap.INVALID_POINT3D, np.uint64)
+    n_in = np.zeros(len(obs.ptr) - 1, np.int64)
+    el = np.empty((int(inlier.sum()), 2), np.uint32)
+    m = _scatter_tracks(obs.ptr, inlier, is_kept, obs.point_ids, obs.image_ids, obs.point2D_idx,
+                        pos, first, ids2d, n_in, el)
+    points2D = {int(i): (files["images"][int(i)][4], ids2d[first[k]:first[k + 1]])
+                for k, i in enumerate(iids)}
+    ptr = np.concatenate([[0], np.cumsum(n_in[kept])]).astype(np.int64)
+    return points2D, (obs.point_ids[kept], points[kept], colours[kept], errors[kept], ptr, el[:m])
+
+
+@njit(parallel=True, cache=True)
+def _mean_depth(X, ptr, inlier, dirs, centres):
+    """Each track's mean depth along its inlier rays (0 without inliers)."""
+    out = np.zeros(len(ptr) - 1)
+    for k in prange(len(ptr) - 1):
+        s, n = 0.0, 0
+        for o in range(ptr[k], ptr[k + 1]):
+            if inlier[o]:
+                s += dirs[o, 0] * (X[k, 0] - centres[o, 0]) + dirs[o, 1] * (X[k, 1] - centres[o, 1]) \
+                    + dirs[o, 2] * (X[k, 2] - centres[o, 2])
+                n += 1
+        out[k] = s / n if n else 0.0
+    return out
+
+
+@njit(cache=True)
+def _scatter_tracks(ptr, inlier, is_kept, point_ids, image_ids, p2d, pos, first, ids2d, n_in, el):
+    """One pass over the observations of kept tracks that are inliers: their
+    point3D id into their image's points2D (ids2d, image k at first[k]), and
+    (image_id, point2D_idx) into el in track order. Returns el's length."""
+    m = 0
+    for k in range(len(ptr) - 1):
+        if not is_kept[k]:
+            continue
+        for o in range(ptr[k], ptr[k + 1]):
+            if inlier[o]:
+                ids2d[first[pos[o]] + p2d[o]] = point_ids[k]
+                el[m, 0] = image_ids[o]
+                el[m, 1] = p2d[o]
+                m += 1
+                n_in[k] += 1
+    return m
 
 
 def per_image_rows(rec, obs, inlier, rep_err, ang_err):
@@ -224,9 +259,7 @@ def _html(path, rep, rec, ang_in, rep_in, tr, rep_ours, obs, n_in, rep_mean):
                  ("ours reprojection error (inliers)", rep["ours"]["reprojection_error_px"], "px"),
                  ("distance moved from the input point", rep["moved"], "(model units)")]
     X = tr.points[kept]
-    depth = np.bincount(obs.row_track, np.where(tr.inlier, np.einsum(
-        "ij,ij->i", obs.dirs, np.nan_to_num(tr.points)[obs.row_track] - obs.centres), 0.0),
-        minlength=len(kept)) / np.maximum(n_in, 1)
+    depth = _mean_depth(np.nan_to_num(tr.points), obs.ptr, tr.inlier, obs.dirs, obs.centres)
     moved = np.linalg.norm(X - obs.xyz[kept], axis=1)
     figs = cloud_views(X, rep_mean[kept], "mean reprojection error (px)") + [
         report.hist_svg([("input", np.degrees(ang_in)), ("ours (inliers)", np.degrees(tr.errors[tr.inlier]))],

@@ -10,6 +10,7 @@ import sys
 import time
 
 import numpy as np
+from numba import njit
 
 from .twoview import Status
 
@@ -121,37 +122,74 @@ def _legend(labels, kinds=None):
     return body
 
 
+@njit(cache=True)
+def _finite_range(v):
+    """(number of finite values, their min, their max) in one pass."""
+    n, lo, hi = 0, np.inf, -np.inf
+    for x in v:
+        if np.isfinite(x):
+            n += 1
+            lo = min(lo, x)
+            hi = max(hi, x)
+    return n, lo, hi
+
+
+@njit(cache=True)
+def _counts(v, edges):
+    """Histogram of the finite values of v over equal-width `edges`, values
+    outside clipped into the first or last bin (one pass, no copies)."""
+    nb = len(edges) - 1
+    lo, hi = edges[0], edges[-1]
+    out = np.zeros(nb, np.int64)
+    scale = nb / (hi - lo)
+    for x in v:
+        if not np.isfinite(x):
+            continue
+        i = int((min(max(x, lo), hi) - lo) * scale)
+        i = min(max(i, 0), nb - 1)
+        if i > 0 and x < edges[i]:   # rounding at a bin edge, as numpy corrects it
+            i -= 1
+        elif i < nb - 1 and x >= edges[i + 1]:
+            i += 1
+        out[i] += 1
+    return out
+
+
 def hist_svg(series, title, xlabel, integer=False, clip_percentile=99.5):
     """Histogram of one or more (label, values) series, drawn as outlines so
     that overlapping series all stay visible. Values beyond the
     `clip_percentile` of the data go into the last bin, and the plot says so.
     `integer`: one bin per whole number (track lengths). Beyond a million
     values the clipping percentile is taken on an even subsample of them."""
-    finite = [(lab, np.asarray(v, dtype=np.float64)[np.isfinite(np.asarray(v, dtype=np.float64))])
-              for lab, v in series]
-    allv = np.concatenate([v for _, v in finite] + [np.empty(0)])
-    if allv.size == 0:
+    arrays = [(lab, np.ascontiguousarray(v, dtype=np.float64)) for lab, v in series]
+    ranges = [_finite_range(v) for _, v in arrays]
+    total = sum(n for n, _, _ in ranges)
+    if total == 0:
         return empty_svg(title, "no values")
+    vmin = min(lo for n, lo, _ in ranges if n)
+    vmax = max(hi for n, _, hi in ranges if n)
+    step = -(-sum(len(v) for _, v in arrays) // 1_000_000)
+    sample = np.concatenate([v[::step] for _, v in arrays])
+    sample = sample[np.isfinite(sample)]
+    if not sample.size:
+        sample = np.array([vmax])
     note = None
-    sample = allv[::-(-allv.size // 1_000_000)]
     if integer:
-        lo, hi = int(allv.min()), int(allv.max())
+        lo, hi = int(vmin), int(vmax)
         if hi - lo > 80:
             hi = int(np.percentile(sample, clip_percentile))
             note = f"values above {hi} counted at {hi} ({clip_percentile}th percentile)"
         edges = np.arange(lo - 0.5, hi + 1.5)
     else:
-        lo = min(0.0, float(allv.min()))
+        lo = min(0.0, vmin)
         hi = float(np.percentile(sample, clip_percentile))
-        if hi < allv.max():
+        if hi < vmax:
             note = f"values above {hi:.3g} counted in the last bin ({clip_percentile}th percentile)"
         if not hi > lo:
             hi = lo + 1.0
         edges = np.linspace(lo, hi, 61)
-    # values clipped into the range; equal-width bins by range= (numpy's fast
-    # path: a multiply per value, not a binary search)
-    counts = [np.histogram(np.clip(v, edges[0], edges[-1]), len(edges) - 1, (edges[0], edges[-1]))[0]
-              for _, v in finite]
+    counts = [_counts(v, edges) for _, v in arrays]
+    finite = arrays
     top = max(int(c.max()) for c in counts) or 1
 
     def body(X, Y):

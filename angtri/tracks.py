@@ -122,6 +122,20 @@ def _select_pairs(ptr, dirs, max_pairs, offsets, out_a, out_b, out_track):
                 c += 1
 
 
+@njit(inline="always", **_NJ)
+def _angle(sn, cs):
+    """atan2(sn, cs) for sn >= 0; below 0.05 rad by the arctangent series to
+    z^11 (truncation under 1e-17 relative, about an ulp as atan2 itself),
+    several times faster than libm's atan2 for the small angles that
+    inliers have."""
+    if cs > 0.0 and sn <= 0.05 * cs:
+        z = sn / cs
+        z2 = z * z
+        return z * (1.0 + z2 * (-1.0 / 3.0 + z2 * (0.2 + z2 * (-1.0 / 7.0 + z2 * (
+            1.0 / 9.0 + z2 * (-1.0 / 11.0 + z2 * (1.0 / 13.0)))))))
+    return math.atan2(sn, cs)
+
+
 @njit(**_NJ)
 def _obs_error(X, d, c):
     """Angle between world ray d and the direction from centre c to X."""
@@ -129,8 +143,7 @@ def _obs_error(X, d, c):
     x0 = d[1] * v2 - d[2] * v1
     x1 = d[2] * v0 - d[0] * v2
     x2 = d[0] * v1 - d[1] * v0
-    return math.atan2(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2),
-                      d[0] * v0 + d[1] * v1 + d[2] * v2)
+    return _angle(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), d[0] * v0 + d[1] * v1 + d[2] * v2)
 
 
 @njit(parallel=True, **_NJ)
@@ -291,7 +304,7 @@ def _criterion(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-1)
         w1 = d[2] * v0 - d[0] * v2
         w2 = d[0] * v1 - d[1] * v0
         ww = w0 * w0 + w1 * w1 + w2 * w2
-        th = math.atan2(math.sqrt(ww), d[0] * v0 + d[1] * v1 + d[2] * v2)
+        th = _angle(math.sqrt(ww), d[0] * v0 + d[1] * v1 + d[2] * v2)
         mx = max(mx, th)
         if kind == 1:
             f += ww / (v0 * v0 + v1 * v1 + v2 * v2)
@@ -343,40 +356,42 @@ def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-
         w1 = d2 * v0 - d0 * v2
         w2 = d0 * v1 - d1 * v0
         sn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        in2 = 1.0 / n2   # inverses once: divisions are the slow part here
         # rho' (r1), rho'' (r2); the model: m (I - v v^T / n^2) / n^2 + b g g^T
         if kind == 1:
-            r1, r2 = 2.0 * sn * a / n2, 2.0 * (a * a - sn * sn) / n2
+            r1, r2 = 2.0 * sn * a * in2, 2.0 * (a * a - sn * sn) * in2
             m, b = 2.0, 0.0
         elif p == 1.0:
             # rho' = theta / sqrt(theta^2 + k^2) and rho'' = k^2 / (...)^3 only
             # depend on theta where it is near k (1e-12), and there sin theta
             # = theta to 1e-24: no atan2 in front of the camera
-            th = sn / math.sqrt(n2) if a > 0 else math.atan2(sn, a)
-            rk = math.sqrt(th * th + scale * scale)
-            r1, r2 = th / rk, scale * scale / (rk * rk * rk)
-            m, b = 1.0 / rk, 0.0
+            th = sn * math.sqrt(in2) if a > 0 else math.atan2(sn, a)
+            irk = 1.0 / math.sqrt(th * th + scale * scale)
+            r1, r2 = th * irk, scale * scale * irk * irk * irk
+            m, b = irk, 0.0
         else:
             th = math.atan2(sn, a)
             r1 = p * (th / scale) ** (p - 1.0) / scale
             m = p * (th / scale) ** (p - 2.0) / (scale * scale)
             r2 = (p - 1.0) * m
             b = (p - 2.0) * m
-        m /= n2
+        m *= in2
         if sn > 0:
-            alpha, beta = a / (sn * n2), -1.0 / sn
-            s3 = sn * sn * sn
+            isn = 1.0 / sn
+            alpha, beta = a * isn * in2, -isn
+            is3 = isn * isn * isn
             g0 += r1 * (alpha * v0 + beta * d0)
             g1 += r1 * (alpha * v1 + beta * d1)
             g2 += r1 * (alpha * v2 + beta * d2)
             # exact: r2 g g^T + r1 Hessian(theta); model: m Q + b g g^T
-            cvv = r2 * alpha * alpha - r1 * a * (1.0 / (s3 * n2) + 2.0 / (sn * n2 * n2))
-            cvd = r2 * alpha * beta + r1 / s3
-            cdd = r2 * beta * beta - r1 * a / s3
+            cvv = r2 * alpha * alpha - r1 * a * (is3 * in2 + 2.0 * isn * in2 * in2)
+            cvd = r2 * alpha * beta + r1 * is3
+            cdd = r2 * beta * beta - r1 * a * is3
             ci = r1 * alpha
-            mvv, mvd, mdd = b * alpha * alpha - m / n2, b * alpha * beta, b * beta * beta
+            mvv, mvd, mdd = b * alpha * alpha - m * in2, b * alpha * beta, b * beta * beta
         else:   # X on the ray: the gradient is 0 (l2, linf) or a kink (l1)
-            cvv, cvd, cdd, ci = -m / n2, 0.0, 0.0, m
-            mvv, mvd, mdd = -m / n2, 0.0, 0.0
+            cvv, cvd, cdd, ci = -m * in2, 0.0, 0.0, m
+            mvv, mvd, mdd = -m * in2, 0.0, 0.0
         e00 += cvv * v0 * v0 + 2.0 * cvd * v0 * d0 + cdd * d0 * d0 + ci
         e01 += cvv * v0 * v1 + cvd * (v0 * d1 + d0 * v1) + cdd * d0 * d1
         e02 += cvv * v0 * v2 + cvd * (v0 * d2 + d0 * v2) + cdd * d0 * d2
