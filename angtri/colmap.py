@@ -346,7 +346,8 @@ def read_files(path) -> dict:
         raise ModelError(f"{where}: image {_some(bad_cam)}: its camera is not in cameras.{fmt}")
     ids, xyz, rgb, ptr, el = pts
     where = path / f"points3D.{fmt}"
-    if len(np.unique(ids)) != len(ids):
+    sorted_ids = np.sort(ids)   # (numpy's hash-based unique is slow on uint64)
+    if (sorted_ids[1:] == sorted_ids[:-1]).any():
         raise ModelError(f"{where}: a point3D id appears twice")
     if len(el):
         iids = np.array(sorted(imgs), np.int64)
@@ -363,7 +364,11 @@ def read_files(path) -> dict:
             k = int(np.flatnonzero(over)[0])
             raise ModelError(f"{where}: a track names point2D {int(el[k, 1])} of image "
                              f"{int(e_img[k])}, which has only {int(n2d[pos_c[k]])}")
-    return {"format": fmt, "cameras": cams, "images": imgs, "points3D": pts}
+    else:
+        pos = np.empty(0, np.int64)
+    # points3D: ids, xyz, rgb, ptr, elements, and each element's image as a
+    # row of the sorted image ids
+    return {"format": fmt, "cameras": cams, "images": imgs, "points3D": (ids, xyz, rgb, ptr, el, pos)}
 
 
 class Model:
@@ -496,7 +501,7 @@ def track_arrays(files) -> dict:
     (T+1,) CSR offsets, image_ids, point2D_idx (M,) int64 and xy (M, 2) of
     each track element, image_index (M,) its image's row in image_list (the
     model's image ids, sorted)."""
-    ids, xyz, rgb, ptr, el = files["points3D"]
+    ids, xyz, rgb, ptr, el = files["points3D"][:5]
     order = np.argsort(ids, kind="stable")
     L = np.diff(ptr)[order]
     new_ptr = np.concatenate([[0], np.cumsum(L)]).astype(np.int64)
@@ -508,7 +513,7 @@ def track_arrays(files) -> dict:
     all_xy = np.concatenate([imgs[i][4] for i in iids] + [np.empty((0, 2))])
     image_ids = el[:, 0].astype(np.int64)
     p2d = el[:, 1].astype(np.int64)
-    index = np.searchsorted(iids, image_ids)
+    index = files["points3D"][5][src]
     xy = all_xy[first[index] + p2d] if len(el) else np.empty((0, 2))
     return dict(point_ids=ids[order], xyz=xyz[order], rgb=rgb[order], ptr=new_ptr,
                 image_ids=image_ids, point2D_idx=p2d, xy=xy, image_list=iids, image_index=index)

@@ -425,7 +425,7 @@ def test_extreme_ids_in_a_binary_model(tmp_path):
     src = FIXTURES / "pinhole_model"
     files = colmap.read_files(src)
     first, big_img = sorted(files["images"])[0], 2**31 + 5
-    ids, xyz, rgb, ptr, el = files["points3D"]
+    ids, xyz, rgb, ptr, el, _ = files["points3D"]
     new_ids = ids.copy()
     new_ids[:2] = [2**63 + 1, 2**64 - 3]
     idmap = dict(zip(ids.tolist(), new_ids.tolist()))
