@@ -501,19 +501,21 @@ def track_arrays(files) -> dict:
     (T+1,) CSR offsets, image_ids, point2D_idx (M,) int64 and xy (M, 2) of
     each track element, image_index (M,) its image's row in image_list (the
     model's image ids, sorted)."""
-    ids, xyz, rgb, ptr, el = files["points3D"][:5]
-    order = np.argsort(ids, kind="stable")
-    L = np.diff(ptr)[order]
-    new_ptr = np.concatenate([[0], np.cumsum(L)]).astype(np.int64)
-    src = np.repeat(ptr[:-1][order] - new_ptr[:-1], L) + np.arange(int(new_ptr[-1]))
-    el = el[src]
+    ids, xyz, rgb, ptr, el, index = files["points3D"]
+    if len(ids) < 2 or (ids[1:] > ids[:-1]).all():   # already in id order: no gathers
+        order, new_ptr = slice(None), np.asarray(ptr, np.int64)
+    else:
+        order = np.argsort(ids, kind="stable")
+        L = np.diff(ptr)[order]
+        new_ptr = np.concatenate([[0], np.cumsum(L)]).astype(np.int64)
+        src = np.repeat(ptr[:-1][order] - new_ptr[:-1], L) + np.arange(int(new_ptr[-1]))
+        el, index = el[src], index[src]
     imgs = files["images"]
     iids = np.array(sorted(imgs), np.int64)
     first = np.concatenate([[0], np.cumsum([len(imgs[i][4]) for i in iids])]).astype(np.int64)
     all_xy = np.concatenate([imgs[i][4] for i in iids] + [np.empty((0, 2))])
     image_ids = el[:, 0].astype(np.int64)
     p2d = el[:, 1].astype(np.int64)
-    index = files["points3D"][5][src]
     xy = all_xy[first[index] + p2d] if len(el) else np.empty((0, 2))
     return dict(point_ids=ids[order], xyz=xyz[order], rgb=rgb[order], ptr=new_ptr,
                 image_ids=image_ids, point2D_idx=p2d, xy=xy, image_list=iids, image_index=index)

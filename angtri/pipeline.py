@@ -10,6 +10,8 @@ from . import colmap, export, report
 from .cameras import observations, reprojection_errors
 from .tracks import retriangulate, track_errors
 
+DEG = 180.0 / math.pi
+
 
 def image_files(rec, images, image_ids=None):
     """{image_id: path} of the model's images found under `images` (COLMAP
@@ -128,12 +130,12 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
         "images": None if images is None else {
             "found": len(files), "missing": len(missing), "unreadable": len(unreadable),
             "missing_names": (missing + unreadable)[:50]},
-        "input": {"angular_error_deg": report.stats(np.degrees(ang_in)),
+        "input": {"angular_error_deg": report.stats(ang_in, DEG),
                   "reprojection_error_px": report.stats(rep_in)},
-        "ours": {"angular_error_deg": report.stats(np.degrees(tr.errors[tr.inlier])),
+        "ours": {"angular_error_deg": report.stats(tr.errors[tr.inlier], DEG),
                  "reprojection_error_px": report.stats(rep_ours[tr.inlier])},
         "ours_all_observations_of_kept_tracks": {
-            "angular_error_deg": report.stats(np.degrees(tr.errors[kept_rows])),
+            "angular_error_deg": report.stats(tr.errors[kept_rows], DEG),
             "reprojection_error_px": report.stats(rep_ours[kept_rows])},
         "moved": report.stats(np.linalg.norm(tr.points[kept] - original[kept], axis=1)),
         "timing_s": timing,

@@ -26,21 +26,25 @@ def discarded(codes):
     return {k: v for k, v in counts.items() if v}
 
 
-def stats(values):
-    """{mean, median, p90, max, n} of the finite values (None when empty)."""
+def stats(values, scale=1.0):
+    """{mean, median, p90, max, n} of the finite values times `scale` (None
+    when empty)."""
     v = np.asarray(values, dtype=np.float64)
     v = v[np.isfinite(v)]
     if v.size == 0:
         return {"mean": None, "median": None, "p90": None, "max": None, "n": 0}
     # median and 90th percentile (linear interpolation, as numpy's) from one partition
     n = v.size
+    mean, vmax = float(v.mean()), float(v.max())
     ks = sorted({(n - 1) // 2, n // 2, int(np.floor(0.9 * (n - 1))), min(n - 1, int(np.floor(0.9 * (n - 1))) + 1)})
-    part = np.partition(v, ks)
+    if v is values or not v.flags.owndata:
+        v = v.copy()
+    v.partition(ks)   # in place, on our own copy
     h = 0.9 * (n - 1)
     lo = int(np.floor(h))
-    p90 = part[lo] + (h - lo) * (part[min(n - 1, lo + 1)] - part[lo])
-    return {"mean": float(v.mean()), "median": float(0.5 * (part[(n - 1) // 2] + part[n // 2])),
-            "p90": float(p90), "max": float(v.max()), "n": int(n)}
+    p90 = v[lo] + (h - lo) * (v[min(n - 1, lo + 1)] - v[lo])
+    return {"mean": mean * scale, "median": float(0.5 * (v[(n - 1) // 2] + v[n // 2])) * scale,
+            "p90": float(p90) * scale, "max": vmax * scale, "n": int(n)}
 
 
 def run_info(options):
