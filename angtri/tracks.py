@@ -268,22 +268,25 @@ def _refine(X, ptr, inlier, dirs, centres, G, iters, eps, out, out_err, out_take
 # --- refinement in the method's own criterion ---------------------------------
 #
 # Each inlier o of a track sees X along v = X - c_o, n = |v|, u = v / n; its
-# angular error is theta = atan2(|d x u|, d.u) and grad theta = -q / (n sin
-# theta), q = d - (d.u) u (|q| = sin theta). The criteria: l1 sum theta, l2
-# (and midpoint) sum sin^2 theta, linf max theta. Each step is Newton's with
-# the exact gradient and a positive semi-definite model of the Hessian, then
-# an Armijo backtracking line search on the exact criterion, so every accepted
-# step lowers it:
+# angular error is theta = atan2(|d x v|, d.v), with grad theta = -q / (n sin
+# theta), q = d - (d.u) u. The criteria: l1 sum theta, l2 (and midpoint) sum
+# sin^2 theta, linf max theta. Each step is Newton's on the exact gradient and
+# Hessian (`_derivatives`); where the Hessian is indefinite (angles are not
+# convex along depth) a ridge is added as in Levenberg-Marquardt, and a
+# positive semi-definite model is the last resort:
 #   sum rho(theta): H = sum rho'(theta)/theta (Q + max(p - 2, 0) g^ g^T) / n^2
-# with Q = I - u u^T and g^ the unit gradient direction, rho = theta^p (the
-# IRLS / Weiszfeld majoriser for p = 1), and for sin^2 the Gauss-Newton
-# 2 sum Q / n^2. l1's optimum often lies on one of the rays (as with two
-# views), where theta has a kink; it is minimised as sum sqrt(theta^2 + k^2),
-# smooth, with k falling from a tenth of the mean error by factors of 100 to
-# 1e-10 rad (warm-started: Newton converges fast at each scale), so that the
-# result is within n 1e-10 of the sum of angles' minimum. linf (quasi-convex) is the limit of (sum theta^p)^(1/p): p
-# rises from 8 to 2^21 by factors of 4, each stage warm-started from the
-# last, so max theta is within ln(n) / 2^21 of its minimum (relative) at worst.
+# with Q = I - u u^T, g^ the unit gradient and rho = theta^p (the IRLS /
+# Weiszfeld majoriser for p = 1; 2 sum Q / n^2 for sin^2). An Armijo
+# backtracking line search on the criterion itself follows, so every
+# accepted step lowers it.
+#   l1: its optimum often lies exactly on one observation's ray (always with
+# two views, the paper's result), where theta has a kink. Each term is
+# smoothed as sqrt(theta^2 + 1e-24), and `_descend_l1` handles the rays
+# explicitly (1D optimum along the ray, the subgradient test, a guided step
+# off it), since Newton's method alone creeps near a kink.
+#   linf (quasi-convex) is the limit of (sum theta^p)^(1/p): p rises from 16
+# to 2^22 by factors of 8, each stage warm-started from the last, so max
+# theta is within ln(n) / 2^22 of its minimum (relative) at worst.
 
 _KINK = 1e-12
 _LINF_P = (16.0, 128.0, 1024.0, 8192.0, 65536.0, 524288.0, 4194304.0)
