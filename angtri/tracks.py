@@ -614,8 +614,9 @@ def _descend_l1(x, s, e, inlier, dirs, centres, size, n_in):
     at the ray x is nearest to: where the others' gradient normal to it is
     short enough for its best point to be the optimum, that point is found
     exactly (`_on_ray`); otherwise, if x is on or near the ray (within a
-    thousandth of the mean error), it leaves it (`_leave_ray`), and takes up to 3 Newton steps on the smooth sum (sqrt(theta^2 + 1e-24)
-    per term)."""
+    thousandth of the mean error), it leaves it (`_leave_ray`); then up to
+    3 Newton steps on the smooth sum (sqrt(theta^2 + 1e-24) per term), the
+    round's end where they converge."""
     f, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK)
     tried = -1
     for rnd in range(10):
