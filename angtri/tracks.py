@@ -335,6 +335,18 @@ def _solve3(h00, h01, h02, h11, h12, h22, g0, g1, g2):
             -(g0 * c02 + g1 * c12 + g2 * c22) / det, True)
 
 
+@njit(inline="always", **_NJ)
+def _sym(cvv, cvd, cdd, ci, v0, v1, v2, d0, d1, d2):
+    """The 6 entries (00 01 02 11 12 22) of cvv v v^T + cvd (v d^T + d v^T)
+    + cdd d d^T + ci I."""
+    return (cvv * v0 * v0 + 2.0 * cvd * v0 * d0 + cdd * d0 * d0 + ci,
+            cvv * v0 * v1 + cvd * (v0 * d1 + d0 * v1) + cdd * d0 * d1,
+            cvv * v0 * v2 + cvd * (v0 * d2 + d0 * v2) + cdd * d0 * d2,
+            cvv * v1 * v1 + 2.0 * cvd * v1 * d1 + cdd * d1 * d1 + ci,
+            cvv * v1 * v2 + cvd * (v1 * d2 + d1 * v2) + cdd * d1 * d2,
+            cvv * v2 * v2 + 2.0 * cvd * v2 * d2 + cdd * d2 * d2 + ci)
+
+
 @njit(**_NJ)
 def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-1):
     """Gradient (3), exact Hessian (6: 00 01 02 11 12 22) and its positive
@@ -395,18 +407,12 @@ def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-
         else:   # X on the ray: the gradient is 0 (l2, linf) or a kink (l1)
             cvv, cvd, cdd, ci = -m * in2, 0.0, 0.0, m
             mvv, mvd, mdd = -m * in2, 0.0, 0.0
-        e00 += cvv * v0 * v0 + 2.0 * cvd * v0 * d0 + cdd * d0 * d0 + ci
-        e01 += cvv * v0 * v1 + cvd * (v0 * d1 + d0 * v1) + cdd * d0 * d1
-        e02 += cvv * v0 * v2 + cvd * (v0 * d2 + d0 * v2) + cdd * d0 * d2
-        e11 += cvv * v1 * v1 + 2.0 * cvd * v1 * d1 + cdd * d1 * d1 + ci
-        e12 += cvv * v1 * v2 + cvd * (v1 * d2 + d1 * v2) + cdd * d1 * d2
-        e22 += cvv * v2 * v2 + 2.0 * cvd * v2 * d2 + cdd * d2 * d2 + ci
-        m00 += mvv * v0 * v0 + 2.0 * mvd * v0 * d0 + mdd * d0 * d0 + m
-        m01 += mvv * v0 * v1 + mvd * (v0 * d1 + d0 * v1) + mdd * d0 * d1
-        m02 += mvv * v0 * v2 + mvd * (v0 * d2 + d0 * v2) + mdd * d0 * d2
-        m11 += mvv * v1 * v1 + 2.0 * mvd * v1 * d1 + mdd * d1 * d1 + m
-        m12 += mvv * v1 * v2 + mvd * (v1 * d2 + d1 * v2) + mdd * d1 * d2
-        m22 += mvv * v2 * v2 + 2.0 * mvd * v2 * d2 + mdd * d2 * d2 + m
+        h = _sym(cvv, cvd, cdd, ci, v0, v1, v2, d0, d1, d2)
+        e00, e01, e02 = e00 + h[0], e01 + h[1], e02 + h[2]
+        e11, e12, e22 = e11 + h[3], e12 + h[4], e22 + h[5]
+        h = _sym(mvv, mvd, mdd, m, v0, v1, v2, d0, d1, d2)
+        m00, m01, m02 = m00 + h[0], m01 + h[1], m02 + h[2]
+        m11, m12, m22 = m11 + h[3], m12 + h[4], m22 + h[5]
     return (g0, g1, g2, e00, e01, e02, e11, e12, e22, m00, m01, m02, m11, m12, m22)
 
 
