@@ -11,7 +11,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import colmap
-from .cameras import Observations, angular_metric
+from .cameras import Observations
 from .twoview import Status, triangulate
 
 _NJ = dict(cache=True, error_model="numpy")
@@ -235,16 +235,10 @@ def _refine(X, ptr, inlier, dirs, centres, G, iters, eps, out, out_err, out_take
                     b0 += gc * g0
                     b1 += gc * g1
                     b2 += gc * g2
-            # Cramer's rule on the symmetric 3x3 system; stop if singular
-            c00 = a11 * a22 - a12 * a12
-            c01 = a12 * a02 - a01 * a22
-            c02 = a01 * a12 - a11 * a02
-            det = a00 * c00 + a01 * c01 + a02 * c02
-            if not abs(det) > 1e-300:
+            # the symmetric 3x3 system A y = b; stop if singular
+            y0, y1, y2, ok = _solve3(a00, a01, a02, a11, a12, a22, -b0, -b1, -b2)
+            if not ok:
                 break
-            y0 = (b0 * c00 + b1 * c01 + b2 * c02) / det
-            y1 = (b0 * c01 + b1 * (a00 * a22 - a02 * a02) + b2 * (a02 * a01 - a00 * a12)) / det
-            y2 = (b0 * c02 + b1 * (a01 * a02 - a00 * a12) + b2 * (a00 * a11 - a01 * a01)) / det
             step = abs(y0 - x0) + abs(y1 - x1) + abs(y2 - x2)
             x0, x1, x2 = y0, y1, y2
             if step <= 1e-10 * (abs(x0) + abs(x1) + abs(x2)):
@@ -709,26 +703,15 @@ def _gauss_newton(X, tptr, tracks, r, J, out):
     for i in prange(len(tracks)):
         k = tracks[i]
         a = np.zeros((3, 3))
-        b = np.zeros(3)
+        g = np.zeros(3)   # J^T r, the gradient of half the sum of squares
         for o in range(tptr[i], tptr[i + 1]):
             for m in range(2):
                 for u in range(3):
-                    b[u] -= J[o, m, u] * r[o, m]
+                    g[u] += J[o, m, u] * r[o, m]
                     for w in range(3):
                         a[u, w] += J[o, m, u] * J[o, m, w]
-        c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[1, 2]
-        c01 = a[1, 2] * a[0, 2] - a[0, 1] * a[2, 2]
-        c02 = a[0, 1] * a[1, 2] - a[1, 1] * a[0, 2]
-        det = a[0, 0] * c00 + a[0, 1] * c01 + a[0, 2] * c02
-        if not abs(det) > 1e-300:
-            out[k] = X[k]
-            continue
-        c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[0, 2]
-        c12 = a[0, 2] * a[0, 1] - a[0, 0] * a[1, 2]
-        c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[0, 1]
-        out[k, 0] = X[k, 0] + (b[0] * c00 + b[1] * c01 + b[2] * c02) / det
-        out[k, 1] = X[k, 1] + (b[0] * c01 + b[1] * c11 + b[2] * c12) / det
-        out[k, 2] = X[k, 2] + (b[0] * c02 + b[1] * c12 + b[2] * c22) / det
+        y0, y1, y2, ok = _solve3(a[0, 0], a[0, 1], a[0, 2], a[1, 1], a[1, 2], a[2, 2], g[0], g[1], g[2])
+        out[k, 0], out[k, 1], out[k, 2] = X[k, 0] + y0, X[k, 1] + y1, X[k, 2] + y2   # y = 0 if singular
 
 
 def _pixels(obs, cameras, X, rows, track, jacobian=False):
