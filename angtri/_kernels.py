@@ -14,10 +14,12 @@ Speed notes (the loop is bound by divisions and square roots, not memory):
   every method with everything inlined measured L2 1.8x, L-infinity 1.1x,
   L1 and midpoint 1.05-1.15x faster, but numba then compiles each kernel in
   25-30 s instead of 3 s.
-- Angles are not evaluated here. Each angle is written as the pair
-  (|a x b|^2, a . b) into (yy_e, x_e) (N,2) for the errors and (yy_p, x_p)
-  (N,) for the parallax; the caller takes one vectorised sqrt and arctan2.
-  Thresholds are tested on the pairs (`_above`).
+- Angles are not evaluated in the triangulation kernels. Each angle is
+  written as the pair (|a x b|^2, a . b) into (yy_e, x_e) (N,2) for the
+  errors and (yy_p, x_p) (N,) for the parallax; the caller takes one
+  vectorised sqrt and arctan2. Thresholds are tested on the pairs
+  (`_above`). With one pose, the errors and parallax a caller reads come
+  from the returned points instead (`soa_angles`, at the end).
 """
 import math
 
@@ -569,3 +571,118 @@ def soa_midpoint(f0, f1, R, t, th, out_x, out_s, want, yy_e, x_e, yy_p, x_p):
 
 
 SOA_KERNELS = {"midpoint": soa_midpoint, "l1": soa_l1, "l2": soa_l2, "linf": soa_linf}
+
+
+# --- angles from the returned points (the lazy errors and parallax) ---------
+# A `Triangulation`'s errors are the angles between each observed ray and the
+# ray from its camera centre to the returned point, its parallax the angle at
+# that point: for a point in front of both cameras they follow from the point
+# itself, so reading them costs one pass over rays and points, not the
+# correction again. The arctangent is our own, branch-free (selects only), so
+# that the loop vectorises; libm's atan2 does not.
+
+# atan(r) = r + r z P(z), z = r^2, on |r| <= tan(pi/8): Chebyshev fit of
+# degree 11 in z to the series, within 0.75 ulp there (see tests).
+_AT0, _AT1, _AT2, _AT3 = (-0.33333333333333337, 0.1999999999999962,
+                          -0.14285714285602316, 0.11111111096894549)
+_AT4, _AT5, _AT6, _AT7 = (-0.09090908242076301, 0.07692279451938118,
+                          -0.06666091989865791, 0.05874844570771875)
+_AT8, _AT9, _AT10, _AT11 = (-0.05198885247394893, 0.0440217132138834,
+                            -0.030614755924315073, 0.011798947457864303)
+_TAN_PI_8 = 0.41421356237309503
+# pi/4, pi/2 and pi as hi + lo: the offsets added to the reduced arctangent
+_PI4_HI, _PI4_LO = 0.7853981633974483, 3.061616997868383e-17
+_PI2_HI, _PI2_LO = 1.5707963267948966, 6.123233995736766e-17
+_PI_HI, _PI_LO = 3.141592653589793, 1.2246467991473532e-16
+# exact IEEE division and no reassociation: the offsets' order matters
+_ANG_FM = {"contract", "nsz"}
+_ANG = dict(parallel=True, cache=True, error_model="numpy", nogil=True, boundscheck=False,
+            fastmath=_ANG_FM)
+
+
+@njit(inline="always", cache=True, error_model="numpy", boundscheck=False, fastmath=_ANG_FM)
+def atan2_pos(y, x):
+    """atan2(y, x) for y >= 0, within 3 ulp (numpy's within 1; the worst
+    case, 2.5 measured, is just above tan(pi/8), where the reduction rounds).
+
+    With b = max(y, |x|), s = min(y, |x|): atan(s/b), as atan((s-b)/(s+b))
+    + pi/4 where s/b > tan(pi/8), then pi/2 minus it where y > |x| and pi
+    minus that where x < 0; NaN in, NaN out."""
+    ax = abs(x)
+    sw = y > ax
+    big = y if sw else ax
+    small = ax if sw else y
+    red = small > _TAN_PI_8 * big
+    num = small - big if red else small
+    den = small + big if red else big
+    r = num / (den if den > 0.0 else 1.0)   # y = x = 0: 0, as numpy's
+    z = r * r
+    p = _AT11
+    p = p * z + _AT10
+    p = p * z + _AT9
+    p = p * z + _AT8
+    p = p * z + _AT7
+    p = p * z + _AT6
+    p = p * z + _AT5
+    p = p * z + _AT4
+    p = p * z + _AT3
+    p = p * z + _AT2
+    p = p * z + _AT1
+    p = p * z + _AT0
+    q = r + r * (z * p)
+    hi = _PI4_HI if red else 0.0
+    lo = _PI4_LO if red else 0.0
+    hi, lo, q = (_PI2_HI - hi if sw else hi), (_PI2_LO - lo if sw else lo), (-q if sw else q)
+    neg = x < 0.0
+    hi, lo, q = (_PI_HI - hi if neg else hi), (_PI_LO - lo if neg else lo), (-q if neg else q)
+    a = hi + (q + lo)
+    return a if (x == x) & (y == y) else _NAN
+
+
+@njit(inline="always", cache=True, error_model="numpy", boundscheck=False, fastmath=_ANG_FM)
+def _angle_between(a0, a1, a2, b0, b1, b2):
+    c0, c1, c2 = _cross(a0, a1, a2, b0, b1, b2)
+    return atan2_pos(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), _dot(a0, a1, a2, b0, b1, b2))
+
+
+@njit(inline="always", cache=True, error_model="numpy", boundscheck=False, fastmath=_ANG_FM)
+def _rows_in(a_, a, m, buf, r):
+    """Columns of rows a .. a+m-1 of a_ (N, 3) into buf[r], buf[r+1],
+    buf[r+2]: one strided read and one contiguous write per loop (a loop
+    that writes all three rows at once measured 1.3x slower)."""
+    for j in range(3):
+        b = buf[r + j]
+        for k in range(m):
+            b[k] = a_[a + k, j]
+
+
+@njit(**_ANG)
+def soa_angles(f0, f1, R, t, X, errors, parallax):
+    """errors (N, 2) and parallax (N,) of points X (N, 3) in camera 1's frame:
+    angle(R f0, X - t), angle(f1, X) and angle(X - t, X)."""
+    n = f0.shape[0]
+    t0, t1, t2 = t[0], t[1], t[2]
+    for ch in prange((n + CH - 1) // CH):
+        a = ch * CH
+        m = min(n, a + CH) - a
+        buf, out = np.empty((9, CH)), np.empty((3, CH))
+        _rows_in(f0, a, m, buf, 0)
+        _rows_in(f1, a, m, buf, 3)
+        _rows_in(X, a, m, buf, 6)
+        for k in range(m):
+            y0, y1, y2 = buf[0, k], buf[1, k], buf[2, k]
+            m0 = R[0, 0] * y0 + R[0, 1] * y1 + R[0, 2] * y2
+            m1 = R[1, 0] * y0 + R[1, 1] * y1 + R[1, 2] * y2
+            m2 = R[2, 0] * y0 + R[2, 1] * y1 + R[2, 2] * y2
+            x0, x1, x2 = buf[6, k], buf[7, k], buf[8, k]
+            d0, d1, d2 = x0 - t0, x1 - t1, x2 - t2
+            out[0, k] = _angle_between(m0, m1, m2, d0, d1, d2)
+            out[1, k] = _angle_between(buf[3, k], buf[4, k], buf[5, k], x0, x1, x2)
+            out[2, k] = _angle_between(d0, d1, d2, x0, x1, x2)
+        for j in range(2):
+            b = out[j]
+            for k in range(m):
+                errors[a + k, j] = b[k]
+        b = out[2]
+        for k in range(m):
+            parallax[a + k] = b[k]

@@ -36,7 +36,8 @@ class Triangulation:
 
     `errors` and `parallax` are computed when first read (then kept), so a
     caller that needs only points and status never pays for the angles; they
-    are computed from the rays given, so leave those unchanged until then.
+    are computed from the rays given and the points returned, so leave both
+    unchanged until then.
     """
     __slots__ = ("points", "status", "_errors", "_parallax", "_lazy")
 
@@ -154,20 +155,35 @@ def _single_pose(f0, f1, R, t, method, th):
     kernel(f0, f1, R, t, th, points, status, False, none2, none2, none1, none1)
 
     def angles():
-        # The pass again, in chunks whose scratch stays in cache, keeping the
-        # angle pairs this time; one vectorised sqrt + arctan2 per chunk.
+        # In front of both cameras the angles follow from the point: one
+        # vectorised pass (_kernels.soa_angles). Behind a camera the error
+        # is the angle to the corrected ray, not to the point (which lies on
+        # its back half), and a degenerate point is NaN: those rows take the
+        # kernel again, keeping its angle pairs.
         errors, parallax = np.empty((n, 2)), np.empty(n)
-        c = min(n, _CHUNK)
-        xs, ss, x_e, x_p = np.empty((c, 3)), np.empty(c, np.int8), np.empty((c, 2)), np.empty(c)
-        for a in range(0, n, _CHUNK):
-            b = min(n, a + _CHUNK)
-            e, p = errors[a:b], parallax[a:b]
-            kernel(f0[a:b], f1[a:b], R, t, th, xs[:b - a], ss[:b - a], True, e, x_e[:b - a],
-                   p, x_p[:b - a])
-            np.arctan2(np.sqrt(e, out=e), x_e[:b - a], out=e)
-            np.arctan2(np.sqrt(p, out=p), x_p[:b - a], out=p)
+        _kernels.soa_angles(f0, f1, R, t, points, errors, parallax)
+        redo = np.flatnonzero((status == Status.BEHIND) | (status == Status.DEGENERATE))
+        if len(redo):
+            errors[redo], parallax[redo] = _pair_angles(kernel, f0[redo], f1[redo], R, t, th)
         return errors, parallax
     return Triangulation(points, status, lazy=angles)
+
+
+def _pair_angles(kernel, f0, f1, R, t, th):
+    """(errors, parallax) from a structure-of-arrays kernel's angle pairs, in
+    chunks whose scratch stays in cache; one sqrt + arctan2 per chunk."""
+    n = len(f0)
+    errors, parallax = np.empty((n, 2)), np.empty(n)
+    c = min(n, _CHUNK)
+    xs, ss, x_e, x_p = np.empty((c, 3)), np.empty(c, np.int8), np.empty((c, 2)), np.empty(c)
+    for a in range(0, n, _CHUNK):
+        b = min(n, a + _CHUNK)
+        e, p = errors[a:b], parallax[a:b]
+        kernel(f0[a:b], f1[a:b], R, t, th, xs[:b - a], ss[:b - a], True, e, x_e[:b - a],
+               p, x_p[:b - a])
+        np.arctan2(np.sqrt(e, out=e), x_e[:b - a], out=e)
+        np.arctan2(np.sqrt(p, out=p), x_p[:b - a], out=p)
+    return errors, parallax
 
 
 def relative_pose(R0, t0, R1, t1):

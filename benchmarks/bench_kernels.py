@@ -79,12 +79,24 @@ def kernels(n=2_000_000):
         print(f"  {m:<10}{s / 1e6:9.2f}{s / base:13.2f}{TARGET[m]:8.1f}{EARLIER[m]:9.2f}"
               f"{sa / base:11.2f}{TARGET_ANGLES:8.1f}{s / cv:8.2f}"
               f"{s / speeds['midpoint']:15.3f}{PAPER[m]:7.3f}")
+    # Threads: one and all threads alternate within each round, best of 9,
+    # so that the machine's drift hits both alike; the one-thread time is
+    # the best of these rounds and the rounds above (a thread pool still
+    # spinning from the last parallel call can slow the one thread).
     threads = numba.config.NUMBA_NUM_THREADS
+    one, many = {m: math.inf for m in angtri.METHODS}, {m: math.inf for m in angtri.METHODS}
+    for _ in range(9):
+        for m in angtri.METHODS:
+            for nt, best_t in ((1, one), (threads, many)):
+                numba.set_num_threads(nt)
+                tt = time.perf_counter()
+                angtri.triangulate(f0, f1, R, t, m, **th)
+                best_t[m] = min(best_t[m], time.perf_counter() - tt)
     numba.set_num_threads(threads)
     for m in angtri.METHODS:
-        s_all = n / best_of(lambda: angtri.triangulate(f0, f1, R, t, m, **th), 5)
-        print(f"  {m} on {threads} threads: {s_all / 1e6:.2f} M/s ({s_all / speeds[m]:.2f}x one thread;"
-              f" target 1.8x)")
+        single = min(one[m], n / speeds[m])
+        print(f"  {m} on {threads} threads: {n / many[m] / 1e6:.2f} M/s ({single / many[m]:.2f}x one "
+              f"thread; target 1.8x)")
 
 
 def _read_angles(res):

@@ -261,6 +261,69 @@ def test_one_pose_kernels_equal_the_per_point_kernels():
         np.testing.assert_allclose(one.parallax[fin], per.parallax[fin], rtol=0, atol=1e-9)
 
 
+def test_lazy_angles_from_points_equal_the_kernels_angle_pairs():
+    """With one pose the angles read come from the returned points in one
+    vectorised pass; they equal the kernel's own angle pairs (observed against
+    corrected rays, numpy's arctan2) to rounding, and exactly on the rows that
+    take the kernel again (behind a camera, degenerate)."""
+    from angtri import _kernels, twoview
+    rng = np.random.default_rng(12)
+    n = 5000
+    R, t = synthetic.random_rotation(rng), rng.normal(size=3)
+    X0 = rng.normal(size=(n, 3)) * 2 + (0, 0, 3)
+    X0[::37] *= -1                          # behind the cameras
+    X1 = X0 @ R.T + t
+    f0 = synthetic.perturb(X0 / np.linalg.norm(X0, axis=1, keepdims=True), 0.05, rng)
+    f1 = synthetic.perturb(X1 / np.linalg.norm(X1, axis=1, keepdims=True), 0.05, rng)
+    f1[::53] = f0[::53] @ R.T               # degenerate
+    f0[::211] *= -1                         # back-facing observations
+    th = (0.04, 0.02)
+    ths = np.array(twoview._cos_sin(th[0], np.pi) + twoview._cos_sin(th[1], 0.0))
+    for method in angtri.METHODS:
+        res = angtri.triangulate(f0, f1, R, t, method, max_error=th[0], min_parallax=th[1])
+        errors, parallax = twoview._pair_angles(_kernels.SOA_KERNELS[method], f0, f1, R, t, ths)
+        redo = (res.status == Status.BEHIND) | (res.status == Status.DEGENERATE)
+        assert redo.sum() > 100 and (~redo).sum() > 3000
+        np.testing.assert_array_equal(res.errors[redo], errors[redo])
+        np.testing.assert_array_equal(res.parallax[redo], parallax[redo])
+        tol = 1e-10 if method == "midpoint" else 1e-13   # (the midpoint's pairs: its own point)
+        np.testing.assert_allclose(res.errors[~redo], errors[~redo], rtol=0, atol=tol)
+        np.testing.assert_allclose(res.parallax[~redo], parallax[~redo], rtol=0, atol=tol)
+        # large angles too: the rows kept include errors and parallax near pi/2 and beyond
+        assert res.parallax[~redo].max() > 2.0
+
+
+def test_vectorised_arctangent_against_extended_precision():
+    """_kernels.atan2_pos (y >= 0) within 3 ulp of atan2 in extended
+    precision over every octant and 24 decades, special values as numpy's."""
+    from numba import njit
+    from angtri._kernels import atan2_pos
+
+    @njit
+    def many(y, x):
+        out = np.empty(len(y))
+        for i in range(len(y)):
+            out[i] = atan2_pos(y[i], x[i])
+        return out
+
+    rng = np.random.default_rng(0)
+    n = 400_000
+    ang = np.concatenate([rng.uniform(0, np.pi, n), 10.0 ** rng.uniform(-12, 0, n // 2),
+                          np.pi - 10.0 ** rng.uniform(-12, 0, n // 2),
+                          np.pi / 2 + rng.uniform(-1e-6, 1e-6, n // 4),
+                          np.arctan(np.tan(np.pi / 8)) + rng.uniform(-1e-6, 1e-6, n // 4)])
+    rad = 10.0 ** rng.uniform(-12, 12, len(ang))
+    y, x = np.abs(np.sin(ang) * rad), np.cos(ang) * rad
+    got = many(y, x)
+    ref = np.arctan2(y.astype(np.longdouble), x.astype(np.longdouble))
+    ulp = np.abs(got - ref) / np.spacing(np.abs(got))
+    assert float(ulp.max()) <= 3.0
+    special = np.array([[0, 0], [0, 1], [0, -1], [1, 0], [1, 1], [1, -1], [np.inf, 1],
+                        [1, np.inf], [1, -np.inf], [0, np.nan], [np.nan, 1], [5e-324, 1]], float)
+    np.testing.assert_array_equal(many(special[:, 0].copy(), special[:, 1].copy()),
+                                  np.arctan2(special[:, 0], special[:, 1]))
+
+
 # --- properties ---------------------------------------------------------------
 
 def _problem(seed, n=50):
