@@ -14,7 +14,7 @@ from . import colmap
 from .cameras import Observations
 from .twoview import Status, triangulate
 
-_NJ = dict(cache=True, error_model="numpy")
+_NJ = dict(cache=True, error_model="numpy", fastmath={"contract"})
 
 
 @njit(**_NJ)
@@ -332,19 +332,19 @@ def _solve3(h00, h01, h02, h11, h12, h22, g0, g1, g2):
 @njit(inline="always", **_NJ)
 def _sym(cvv, cvd, cdd, ci, v0, v1, v2, d0, d1, d2):
     """The 6 entries (00 01 02 11 12 22) of cvv v v^T + cvd (v d^T + d v^T)
-    + cdd d d^T + ci I."""
-    return (cvv * v0 * v0 + 2.0 * cvd * v0 * d0 + cdd * d0 * d0 + ci,
-            cvv * v0 * v1 + cvd * (v0 * d1 + d0 * v1) + cdd * d0 * d1,
-            cvv * v0 * v2 + cvd * (v0 * d2 + d0 * v2) + cdd * d0 * d2,
-            cvv * v1 * v1 + 2.0 * cvd * v1 * d1 + cdd * d1 * d1 + ci,
-            cvv * v1 * v2 + cvd * (v1 * d2 + d1 * v2) + cdd * d1 * d2,
-            cvv * v2 * v2 + 2.0 * cvd * v2 * d2 + cdd * d2 * d2 + ci)
+    + cdd d d^T + ci I, as v_i (cvv v_j + cvd d_j) + d_i (cvd v_j + cdd d_j)."""
+    p0, p1, p2 = cvv * v0 + cvd * d0, cvv * v1 + cvd * d1, cvv * v2 + cvd * d2
+    q0, q1, q2 = cvd * v0 + cdd * d0, cvd * v1 + cdd * d1, cvd * v2 + cdd * d2
+    return (v0 * p0 + d0 * q0 + ci, v0 * p1 + d0 * q1, v0 * p2 + d0 * q2,
+            v1 * p1 + d1 * q1 + ci, v1 * p2 + d1 * q2, v2 * p2 + d2 * q2 + ci)
 
 
 @njit(**_NJ)
-def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-1):
+def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-1, level=2):
     """Gradient (3), exact Hessian (6: 00 01 02 11 12 22) and its positive
-    semi-definite model (6) of the criterion at X, without observation skip.
+    semi-definite model (6) of the criterion at X, without observation skip;
+    level 0 fills the gradient only, 1 also the exact Hessian (zeros for the
+    rest: the Hessians cost three quarters of the pass).
 
     With a = d.v, s = |d x v| = n sin theta: grad theta = alpha v + beta d,
     alpha = a / (s n^2), beta = -1/s, and its Hessian is
@@ -385,6 +385,7 @@ def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-
             r2 = (p - 1.0) * m
             b = (p - 2.0) * m
         m *= in2
+        alpha = beta = is3 = isn = 0.0
         if sn > 0:
             isn = 1.0 / sn
             alpha, beta = a * isn * in2, -isn
@@ -392,21 +393,24 @@ def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-
             g0 += r1 * (alpha * v0 + beta * d0)
             g1 += r1 * (alpha * v1 + beta * d1)
             g2 += r1 * (alpha * v2 + beta * d2)
-            # exact: r2 g g^T + r1 Hessian(theta); model: m Q + b g g^T
-            cvv = r2 * alpha * alpha - r1 * a * (is3 * in2 + 2.0 * isn * in2 * in2)
-            cvd = r2 * alpha * beta + r1 * is3
-            cdd = r2 * beta * beta - r1 * a * is3
-            ci = r1 * alpha
+        if level >= 1:
+            # exact: r2 g g^T + r1 Hessian(theta)
+            if sn > 0:
+                cvv = r2 * alpha * alpha - r1 * a * (is3 * in2 + 2.0 * isn * in2 * in2)
+                cvd = r2 * alpha * beta + r1 * is3
+                cdd = r2 * beta * beta - r1 * a * is3
+                ci = r1 * alpha
+            else:   # X on the ray: the gradient is 0 (l2, linf) or a kink (l1)
+                cvv, cvd, cdd, ci = -m * in2, 0.0, 0.0, m
+            h = _sym(cvv, cvd, cdd, ci, v0, v1, v2, d0, d1, d2)
+            e00, e01, e02 = e00 + h[0], e01 + h[1], e02 + h[2]
+            e11, e12, e22 = e11 + h[3], e12 + h[4], e22 + h[5]
+        if level >= 2:
+            # the model: m Q + b g g^T
             mvv, mvd, mdd = b * alpha * alpha - m * in2, b * alpha * beta, b * beta * beta
-        else:   # X on the ray: the gradient is 0 (l2, linf) or a kink (l1)
-            cvv, cvd, cdd, ci = -m * in2, 0.0, 0.0, m
-            mvv, mvd, mdd = -m * in2, 0.0, 0.0
-        h = _sym(cvv, cvd, cdd, ci, v0, v1, v2, d0, d1, d2)
-        e00, e01, e02 = e00 + h[0], e01 + h[1], e02 + h[2]
-        e11, e12, e22 = e11 + h[3], e12 + h[4], e22 + h[5]
-        h = _sym(mvv, mvd, mdd, m, v0, v1, v2, d0, d1, d2)
-        m00, m01, m02 = m00 + h[0], m01 + h[1], m02 + h[2]
-        m11, m12, m22 = m11 + h[3], m12 + h[4], m22 + h[5]
+            h = _sym(mvv, mvd, mdd, m, v0, v1, v2, d0, d1, d2)
+            m00, m01, m02 = m00 + h[0], m01 + h[1], m02 + h[2]
+            m11, m12, m22 = m11 + h[3], m12 + h[4], m22 + h[5]
     return (g0, g1, g2, e00, e01, e02, e11, e12, e22, m00, m01, m02, m11, m12, m22)
 
 
@@ -415,8 +419,8 @@ def _newton_step(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale):
     """(step, gradient . step, whether exact) at X: Newton's on the exact
     Hessian where it is positive definite, else on the positive
     semi-definite model above; step 0 if both are singular."""
-    g0, g1, g2, e00, e01, e02, e11, e12, e22, m00, m01, m02, m11, m12, m22 = _derivatives(
-        x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale)
+    g0, g1, g2, e00, e01, e02, e11, e12, e22, _, _, _, _, _, _ = _derivatives(
+        x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, -1, 1)
     y0, y1, y2, exact = _solve3(e00, e01, e02, e11, e12, e22, g0, g1, g2)
     if not exact:
         # indefinite (angles are not convex in depth): the exact Hessian with
@@ -433,6 +437,8 @@ def _newton_step(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale):
     if not exact:
         # the model is singular along a ray when one observation carries all
         # the weight (linf's largest error): add a growing ridge
+        r = _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale)
+        m00, m01, m02, m11, m12, m22 = r[9], r[10], r[11], r[12], r[13], r[14]
         ridge = 0.0
         tr = (m00 + m11 + m22) / 3.0
         for mu in (0.0, 1e-12, 1e-8, 1e-4, 1.0):
@@ -504,11 +510,13 @@ def _on_ray(x, j, s, e, inlier, dirs, centres, size):
                       0, 1.0, _KINK, j)
     for _ in range(30):
         r = _derivatives(c0 + lam * d0, c1 + lam * d1, c2 + lam * d2, s, e, inlier, dirs,
-                         centres, 0, 1.0, _KINK, j)
+                         centres, 0, 1.0, _KINK, j, 1)
         f1 = r[0] * d0 + r[1] * d1 + r[2] * d2
         f2 = (r[3] * d0 * d0 + r[6] * d1 * d1 + r[8] * d2 * d2
               + 2.0 * (r[4] * d0 * d1 + r[5] * d0 * d2 + r[7] * d1 * d2))
         if not f2 > 0:
+            r = _derivatives(c0 + lam * d0, c1 + lam * d1, c2 + lam * d2, s, e, inlier, dirs,
+                             centres, 0, 1.0, _KINK, j)
             f2 = (r[9] * d0 * d0 + r[12] * d1 * d1 + r[14] * d2 * d2
                   + 2.0 * (r[10] * d0 * d1 + r[11] * d0 * d2 + r[13] * d1 * d2))
         if not f2 > 0 or f1 == 0:
@@ -531,7 +539,7 @@ def _on_ray(x, j, s, e, inlier, dirs, centres, size):
         if done:
             break
     x[0], x[1], x[2] = c0 + lam * d0, c1 + lam * d1, c2 + lam * d2
-    r = _derivatives(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK, j)
+    r = _derivatives(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK, j, 0)
     gd = r[0] * d0 + r[1] * d1 + r[2] * d2
     gp[0], gp[1], gp[2] = r[0] - gd * d0, r[1] - gd * d1, r[2] - gd * d2
     # theta_j = 0 on the ray: its smoothed term is the kink's 1e-12
@@ -561,7 +569,7 @@ def _ray_gradient(x, j, s, e, inlier, dirs, centres):
     if not lam > 0:
         return np.inf, gp
     y = centres[j] + lam * d
-    r = _derivatives(y[0], y[1], y[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK, j)
+    r = _derivatives(y[0], y[1], y[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK, j, 0)
     gd = r[0] * d[0] + r[1] * d[1] + r[2] * d[2]
     gp[0], gp[1], gp[2] = r[0] - gd * d[0], r[1] - gd * d[1], r[2] - gd * d[2]
     return math.sqrt(gp[0] ** 2 + gp[1] ** 2 + gp[2] ** 2) * lam, gp
@@ -582,7 +590,7 @@ def _leave_ray(x, j, gp, step, f, s, e, inlier, dirs, centres):
     t = step * v / gn
     # first guess: the minimum along -gp of the others' quadratic model plus
     # theta_j's slope 1/n_j (one pass, instead of many doublings)
-    r = _derivatives(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK, j)
+    r = _derivatives(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK, j, 1)
     w0, w1, w2 = -gp[0] / gn, -gp[1] / gn, -gp[2] / gn
     c = (r[3] * w0 * w0 + r[6] * w1 * w1 + r[8] * w2 * w2
          + 2.0 * (r[4] * w0 * w1 + r[5] * w0 * w2 + r[7] * w1 * w2))
