@@ -4,7 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from numba import njit
+from numba import njit, prange
 
 FILES = ("cameras", "images", "points3D")
 
@@ -482,9 +482,9 @@ def inlier_tracks(obs, inlier, kept):
 # the files instead (`read_files`), for a model given as a Reconstruction by
 # way of pycolmap's own fast binary writer.
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _gather_points3D(buf, head, length, ptr, ids, xyz, rgb, elements):
-    for k in range(len(head)):
+    for k in prange(len(head)):
         o = head[k]
         ids[k] = buf[o:o + 8].view(np.uint64)[0]
         xyz[k] = buf[o + 8:o + 32].view(np.float64)

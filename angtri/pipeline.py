@@ -213,15 +213,19 @@ def _scatter_tracks(ptr, inlier, is_kept, point_ids, image_ids, p2d, pos, first,
 
 def per_image_rows(rec, obs, inlier, rep_err, ang_err):
     """Rows of the per-image table: name, observations, kept, dropped, mean
-    reprojection (px) and angular (deg) error of the kept ones; worst first."""
-    rows = []
-    for iid, r in colmap.group(obs.image_ids):
-        k = inlier[r]
-        e = rep_err[r][k]
-        a = ang_err[r][k]
-        rows.append((rec.images[iid].name, len(r), int(k.sum()), int(len(r) - k.sum()),
-                     float(np.nanmean(e)) if e.size else float("nan"),
-                     float(np.degrees(np.nanmean(a))) if a.size else float("nan")))
+    reprojection (px) and angular (deg) error of the kept ones (finite
+    values); worst first. Sums per image in one pass each (np.bincount)."""
+    idx, n_img = obs.image_index, len(obs.image_R)
+    ids = np.zeros(n_img, np.int64)
+    ids[idx] = obs.image_ids
+    count = lambda w=None: np.bincount(idx, w, minlength=n_img)  # noqa: E731
+    n, k = count(), count(inlier)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fe, fa = inlier & np.isfinite(rep_err), inlier & np.isfinite(ang_err)
+        me = count(np.where(fe, rep_err, 0.0)) / count(fe)
+        ma = np.degrees(count(np.where(fa, ang_err, 0.0)) / count(fa))
+    rows = [(rec.images[int(ids[i])].name, int(n[i]), int(k[i]), int(n[i] - k[i]), float(me[i]),
+             float(ma[i])) for i in np.flatnonzero(n)]
     rows.sort(key=lambda x: -x[4] if np.isfinite(x[4]) else 0)
     return [(n, o, k, d, f"{e:.3f}", f"{a:.4f}") for n, o, k, d, e, a in rows]
 

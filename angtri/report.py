@@ -5,6 +5,7 @@ no plotting library to import, no PNG (so no zlib, see angtri/__init__),
 a fraction of a second for a million observations, and it opens offline.
 """
 import html
+import math
 import json
 import sys
 import time
@@ -26,24 +27,71 @@ def discarded(codes):
     return {k: v for k, v in counts.items() if v}
 
 
+_BINS = 1 << 16
+_MAGNITUDE = 0x7FFFFFFFFFFFFFFF
+
+
+@njit(cache=True)
+def _summary(v, counts):
+    """(n, sum, max) of the finite values of v; counts[b] += 1 for each, b
+    the leading 16 bits of its order-preserving integer key."""
+    vi = v.view(np.int64)
+    n, total, vmax = 0, 0.0, -np.inf
+    for i in range(len(v)):
+        x = v[i]
+        if math.isfinite(x):
+            n += 1
+            total += x
+            vmax = max(vmax, x)
+            k = vi[i] ^ ((vi[i] >> 63) & _MAGNITUDE)
+            counts[(k >> 48) + 32768] += 1
+    return n, total, vmax
+
+
+@njit(cache=True)
+def _gather(v, slot, fill, out):
+    """The finite values whose bin has a slot, grouped by slot (fill: each
+    slot's next row in out)."""
+    vi = v.view(np.int64)
+    for i in range(len(v)):
+        x = v[i]
+        if math.isfinite(x):
+            k = vi[i] ^ ((vi[i] >> 63) & _MAGNITUDE)
+            s = slot[(k >> 48) + 32768]
+            if s >= 0:
+                out[fill[s]] = x
+                fill[s] += 1
+
+
 def stats(values, scale=1.0):
     """{mean, median, p90, max, n} of the finite values times `scale` (None
-    when empty)."""
-    v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    if v.size == 0:
+    when empty). Median and 90th percentile exact (linear interpolation, as
+    numpy's), selected in a histogram of the values' leading bits: one pass
+    counts, a second gathers the bins that hold the ranks wanted, and only
+    those are partitioned (a tenth of the time of partitioning all at 10 M)."""
+    v = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)
+    counts = np.zeros(_BINS, np.int64)
+    n, total, vmax = _summary(v, counts)
+    if n == 0:
         return {"mean": None, "median": None, "p90": None, "max": None, "n": 0}
-    # median and 90th percentile (linear interpolation, as numpy's) from one partition
-    n = v.size
-    mean, vmax = float(v.mean()), float(v.max())
-    ks = sorted({(n - 1) // 2, n // 2, int(np.floor(0.9 * (n - 1))), min(n - 1, int(np.floor(0.9 * (n - 1))) + 1)})
-    if v is values or not v.flags.owndata:
-        v = v.copy()
-    v.partition(ks)   # in place, on our own copy
     h = 0.9 * (n - 1)
     lo = int(np.floor(h))
-    p90 = v[lo] + (h - lo) * (v[min(n - 1, lo + 1)] - v[lo])
-    return {"mean": mean * scale, "median": float(0.5 * (v[(n - 1) // 2] + v[n // 2])) * scale,
+    ranks = sorted({(n - 1) // 2, n // 2, lo, min(n - 1, lo + 1)})
+    cum = np.cumsum(counts)
+    bins = np.unique(np.searchsorted(cum, ranks, side="right"))   # the bin of each rank
+    slot = np.full(_BINS, -1, np.int64)
+    slot[bins] = np.arange(len(bins))
+    start = np.concatenate([[0], np.cumsum(counts[bins])]).astype(np.int64)
+    out = np.empty(int(start[-1]))
+    _gather(v, slot, start[:-1].copy(), out)
+    value = {}
+    for s, b in enumerate(bins):
+        part, before = out[start[s]:start[s + 1]], int(cum[b] - counts[b])
+        local = [r - before for r in ranks if before <= r < before + len(part)]
+        part.partition(local)
+        value.update({r + before: float(part[r]) for r in local})
+    p90 = value[lo] + (h - lo) * (value[min(n - 1, lo + 1)] - value[lo])
+    return {"mean": total / n * scale, "median": 0.5 * (value[(n - 1) // 2] + value[n // 2]) * scale,
             "p90": float(p90) * scale, "max": vmax * scale, "n": int(n)}
 
 

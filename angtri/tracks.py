@@ -462,6 +462,8 @@ def _descend(x, s, e, inlier, dirs, centres, kind, p, scale, iters, size, f=-1.0
                                              p, scale)
         if not gd < 0:
             return f, gd == 0
+        if exact and -0.5 * gd <= 1e-16 * f:
+            return f, True   # Newton's own prediction: nothing left to gain
         t, moved = 1.0, False
         for _ in range(40):
             f1, _ = _criterion(x[0] + t * y0, x[1] + t * y1, x[2] + t * y2, s, e, inlier, dirs,
@@ -519,7 +521,7 @@ def _on_ray(x, j, s, e, inlier, dirs, centres, size):
                              centres, 0, 1.0, _KINK, j)
             f2 = (r[9] * d0 * d0 + r[12] * d1 * d1 + r[14] * d2 * d2
                   + 2.0 * (r[10] * d0 * d1 + r[11] * d0 * d2 + r[13] * d1 * d2))
-        if not f2 > 0 or f1 == 0:
+        if not f2 > 0 or f1 == 0 or 0.5 * f1 * f1 / f2 <= 1e-16 * f:
             break
         step, t, moved = -f1 / f2, 1.0, False
         for _ in range(40):

@@ -1,0 +1,51 @@
+"""Report statistics and the per-image table against numpy and brute force."""
+import numpy as np
+import pytest
+
+import angtri  # noqa: F401  (system zlib before pycolmap)
+from angtri import report, synthetic
+from angtri.cameras import observations
+from angtri.pipeline import per_image_rows
+
+
+@pytest.mark.parametrize("case", ["uniform", "lognormal", "constant", "signed", "one", "ties",
+                                  "non_finite", "zeros"])
+def test_stats_equal_numpy(case):
+    rng = np.random.default_rng(5)
+    v = {"uniform": rng.random(200_001), "lognormal": rng.lognormal(0, 4, 100_000),
+         "constant": np.full(1000, 3.5), "signed": rng.normal(size=12_345) * 1e-3,
+         "one": np.array([2.0]), "ties": rng.integers(0, 5, 100_001).astype(float),
+         "non_finite": np.concatenate([rng.random(999), [np.nan] * 10, [-np.inf, np.inf]]),
+         "zeros": np.array([-0.0, 0.0, 0.0, -0.0, 1.0])}[case]
+    f = v[np.isfinite(v)]
+    s = report.stats(v, 2.0)
+    assert s["n"] == f.size
+    # the ranks are selected exactly, as numpy's median and percentile compute them
+    assert s["median"] == 2.0 * np.median(f) and s["p90"] == 2.0 * np.percentile(f, 90)
+    assert s["max"] == 2.0 * f.max()
+    assert s["mean"] == pytest.approx(2.0 * f.mean(), rel=1e-12)
+
+
+def test_stats_of_nothing():
+    assert report.stats(np.array([np.nan, np.inf]))["n"] == 0
+    assert report.stats([])["median"] is None
+
+
+def test_per_image_rows_against_a_loop():
+    rec, _ = synthetic.synthetic_model("pinhole", n_points=150, n_images=6, seed=2)
+    obs = observations(rec)
+    rng = np.random.default_rng(0)
+    m = len(obs.xy)
+    inlier = rng.random(m) < 0.8
+    rep, ang = rng.random(m), rng.random(m) * 1e-3
+    rep[::17] = np.nan
+    rows = per_image_rows(rec, obs, inlier, rep, ang)
+    assert len(rows) == len(set(obs.image_ids))
+    for name, n, k, d, e, a in rows:
+        iid = next(i for i, im in rec.images.items() if im.name == name)
+        r = obs.image_ids == iid
+        assert (n, k, d) == (r.sum(), (r & inlier).sum(), (r & ~inlier).sum())
+        assert e == f"{np.nanmean(rep[r & inlier]):.3f}"
+        assert a == f"{np.degrees(ang[r & inlier].mean()):.4f}"
+    means = [float(e) for *_, e, _ in rows]
+    assert means == sorted(means, reverse=True)
