@@ -352,18 +352,16 @@ def read_files(path) -> dict:
     if len(el):
         iids = np.array(sorted(imgs), np.int64)
         n2d = np.array([len(imgs[i][4]) for i in iids], np.int64)
-        e_img = el[:, 0].astype(np.int64)
-        pos = np.searchsorted(iids, e_img)
-        pos_c = np.minimum(pos, len(iids) - 1)
-        unknown = (len(iids) == 0) | (iids[pos_c] != e_img)
-        if unknown.any():
-            raise ModelError(f"{where}: a track names image {int(e_img[unknown][0])}, which is not "
-                             f"in images.{fmt}")
-        over = el[:, 1].astype(np.int64) >= n2d[pos_c]
-        if over.any():
-            k = int(np.flatnonzero(over)[0])
+        pos = np.empty(len(el), np.int64)
+        bad = _element_rows(el, iids, n2d, pos)
+        if bad.any():
+            unknown = np.flatnonzero(bad == 1)
+            if len(unknown):
+                raise ModelError(f"{where}: a track names image {int(el[unknown[0], 0])}, which is "
+                                 f"not in images.{fmt}")
+            k = int(np.flatnonzero(bad)[0])
             raise ModelError(f"{where}: a track names point2D {int(el[k, 1])} of image "
-                             f"{int(e_img[k])}, which has only {int(n2d[pos_c[k]])}")
+                             f"{int(el[k, 0])}, which has only {int(n2d[pos[k]])}")
     else:
         pos = np.empty(0, np.int64)
     # points3D: ids, xyz, rgb, ptr, elements, and each element's image as a
@@ -495,6 +493,40 @@ def _gather_points3D(buf, head, length, ptr, ids, xyz, rgb, elements):
             elements[ptr[k] + j, 1] = e[2 * j + 1]
 
 
+@njit(cache=True, parallel=True)
+def _element_rows(el, iids, n2d, pos):
+    """pos: each track element's image as a row of the sorted image ids
+    (binary search, as np.searchsorted); returns per element 0, 1 (image
+    unknown) or 2 (point2D index past the image's points2D)."""
+    n = len(iids)
+    bad = np.zeros(len(el), np.int8)
+    for m in prange(len(el)):
+        img = np.int64(el[m, 0])
+        lo, hi = 0, n
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if iids[mid] < img:
+                lo = mid + 1
+            else:
+                hi = mid
+        pos[m] = lo
+        if lo >= n or iids[min(lo, n - 1)] != img:
+            bad[m] = 1
+        elif np.int64(el[m, 1]) >= n2d[lo]:
+            bad[m] = 2
+    return bad
+
+
+@njit(cache=True, parallel=True)
+def _element_arrays(el, index, first, all_xy, image_ids, p2d, xy):
+    for m in prange(len(el)):
+        image_ids[m] = el[m, 0]
+        p2d[m] = el[m, 1]
+        r = first[index[m]] + p2d[m]
+        xy[m, 0] = all_xy[r, 0]
+        xy[m, 1] = all_xy[r, 1]
+
+
 def track_arrays(files) -> dict:
     """The tracks and keypoints of a `read_files` result as arrays, points
     sorted by id: point_ids (T,) uint64, xyz (T, 3), rgb (T, 3) uint8, ptr
@@ -514,9 +546,8 @@ def track_arrays(files) -> dict:
     iids = np.array(sorted(imgs), np.int64)
     first = np.concatenate([[0], np.cumsum([len(imgs[i][4]) for i in iids])]).astype(np.int64)
     all_xy = np.concatenate([imgs[i][4] for i in iids] + [np.empty((0, 2))])
-    image_ids = el[:, 0].astype(np.int64)
-    p2d = el[:, 1].astype(np.int64)
-    xy = all_xy[first[index] + p2d] if len(el) else np.empty((0, 2))
+    image_ids, p2d, xy = np.empty(len(el), np.int64), np.empty(len(el), np.int64), np.empty((len(el), 2))
+    _element_arrays(el, index, first, all_xy, image_ids, p2d, xy)
     return dict(point_ids=ids[order], xyz=xyz[order], rgb=rgb[order], ptr=new_ptr,
                 image_ids=image_ids, point2D_idx=p2d, xy=xy, image_list=iids, image_index=index)
 

@@ -158,7 +158,11 @@ def test_signal_mid_run_leaves_nothing(tmp_path, sig, code, word):
 
 
 def test_signal_during_start_up(tmp_path):
+    # after the interpreter's own start-up (site, .pth files: a signal there
+    # is CPython's to report, before any of angtri runs), during angtri's
+    bare = max(_wall([PY, "-c", "pass"]) for _ in range(3))
     for delay in (0.05, 0.2, 0.5):
+        delay += bare
         proc = subprocess.Popen([PY, "-m", "angtri", "retriangulate", str(FIXTURES / "pinhole_model"),
                                  "-o", str(tmp_path / "o"), "-q"], stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
@@ -167,6 +171,12 @@ def test_signal_during_start_up(tmp_path):
         _, err = proc.communicate(timeout=60)
         assert "Traceback" not in err and len(err.strip().splitlines()) <= 1, err
         assert not (tmp_path / "o").exists() or proc.returncode == 0
+
+
+def _wall(cmd):
+    t = time.perf_counter()
+    subprocess.run(cmd, capture_output=True, timeout=60)
+    return time.perf_counter() - t
 
 
 @pytest.mark.parametrize("first", ["pycolmap", "angtri"])
