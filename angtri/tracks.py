@@ -60,6 +60,22 @@ def _spread(dirs, s, L, m):
     return np.sort(out)
 
 
+@njit(**_NJ)
+def _stable_order(v):
+    """np.argsort(v, kind="mergesort"): insertion sort where short (a
+    track's 45 pairs: no scratch, a third of the time), merge sort beyond."""
+    if len(v) > 64:
+        return np.argsort(v, kind="mergesort")
+    order = np.arange(len(v))
+    for i in range(1, len(v)):
+        j, o = i, order[i]
+        while j > 0 and v[order[j - 1]] > v[o]:
+            order[j] = order[j - 1]
+            j -= 1
+        order[j] = o
+    return order
+
+
 @njit(parallel=True, **_NJ)
 def _select_pairs(ptr, dirs, max_pairs, offsets, out_a, out_b, out_track):
     """Widest-parallax pairs of each track, deterministic.
@@ -96,7 +112,7 @@ def _select_pairs(ptr, dirs, max_pairs, offsets, out_a, out_b, out_track):
                 cosines[q] = d0[0] * d1[0] + d0[1] * d1[1] + d0[2] * d1[2]
                 ia[q], ib[q] = i, j
                 q += 1
-        order = np.argsort(cosines, kind="mergesort")  # widest angle first
+        order = _stable_order(cosines)  # widest angle first
         o = offsets[k]
         if K == P:
             for q in range(P):

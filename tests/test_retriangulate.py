@@ -8,6 +8,7 @@ import pytest
 import angtri
 from angtri.cameras import observations, reprojection_errors
 from angtri.synthetic import synthetic_model
+from angtri import tracks
 from angtri.tracks import _hypotheses
 
 
@@ -101,6 +102,15 @@ def test_refinement_lowers_reprojection_error():
     eb = reprojection_errors(rec, obs, np.nan_to_num(b.tracks.points))[b.tracks.inlier]
     # it minimises squared reprojection error over the inliers
     assert np.mean(eb ** 2) < 0.99 * np.mean(ea ** 2)
+
+
+def test_pair_ranking_order_is_numpys_stable_sort():
+    """The pairs' ranking (an insertion sort for a short track) is exactly
+    numpy's stable argsort, ties included."""
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 10, 45, 64, 65, 276):
+        v = np.round(rng.normal(size=n), 1)   # many ties
+        np.testing.assert_array_equal(tracks._stable_order(v), np.argsort(v, kind="mergesort"))
 
 
 def test_pair_cap_is_deterministic_and_spreads_observations():
