@@ -510,7 +510,7 @@ def _element_rows(el, iids, n2d, pos):
             else:
                 hi = mid
         pos[m] = lo
-        if lo >= n or iids[min(lo, n - 1)] != img:
+        if lo >= n or iids[lo] != img:
             bad[m] = 1
         elif np.int64(el[m, 1]) >= n2d[lo]:
             bad[m] = 2

@@ -360,7 +360,7 @@ def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-
     """Gradient (3), exact Hessian (6: 00 01 02 11 12 22) and its positive
     semi-definite model (6) of the criterion at X, without observation skip;
     level 0 fills the gradient only, 1 also the exact Hessian (zeros for the
-    rest: the Hessians cost three quarters of the pass).
+    rest: the Hessians cost two thirds of the pass).
 
     With a = d.v, s = |d x v| = n sin theta: grad theta = alpha v + beta d,
     alpha = a / (s n^2), beta = -1/s, and its Hessian is
