@@ -7,6 +7,30 @@ triangulate` works as usual.
 import os
 import sys
 
+
+def _early_exit(signum, frame):
+    """SIGINT/SIGTERM before the command line's own handlers (cli.main):
+    nothing is written yet, so one line and the usual exit code."""
+    word, code = ("interrupted", 130) if signum == 2 else ("terminated", 143)
+    os.write(2, f"angtri: {word}\n".encode())
+    os._exit(code)
+
+
+def _take_signals():
+    import _signal  # built in: no file to look up, unlike `signal`
+    _signal.signal(_signal.SIGINT, _early_exit)
+    _signal.signal(_signal.SIGTERM, _early_exit)
+
+
+# When this import starts the command line (`angtri ...`, `python -m angtri`:
+# argv[0] is "-m" while the package is being located), take the signals first,
+# so that a Ctrl-C during start-up never prints a traceback.
+_argv = getattr(sys, "orig_argv", [])
+if (os.path.basename(sys.argv[0]) == "angtri" if sys.argv and sys.argv[0] != "-m" else
+        "-m" in _argv[:-1] and _argv[_argv.index("-m") + 1] in ("angtri", "angtri.cli", "angtri.cli.main")):
+    _take_signals()
+del _argv
+
 # pycolmap 4.2.1's wheel and Python's zlib module clash: if pycolmap loads
 # before zlib, the first zlib compression aborts the process (free(): invalid
 # pointer). Loading zlib first avoids it; when a caller imported pycolmap

@@ -1,6 +1,6 @@
 """`python -m angtri` runs the command line."""
 import sys
 
-from angtri.cli.main import main
+from angtri.cli import run
 
-sys.exit(main())
+sys.exit(run())

@@ -322,7 +322,11 @@ class Terminated(BaseException):
     so that every `finally` and the atomic output folders clean up."""
 
 
+_RECEIVED = []  # the signals taken, for exceptions that a library re-raised as its own
+
+
 def _on_signal(signum, frame):
+    _RECEIVED.append(signum)
     raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
 
 
@@ -360,8 +364,9 @@ COMMANDS = {"retriangulate": "cmd_retriangulate", "pair": "cmd_pair",
 
 
 def main(argv=None):
-    _own_signals()
+    _RECEIVED.clear()
     try:
+        _own_signals()
         args = build_parser().parse_args(argv)
         _quiet_warnings()
         import pycolmap  # noqa: F401  (angtri loaded zlib first; see angtri/__init__)
@@ -377,6 +382,11 @@ def main(argv=None):
     except SystemExit as e:  # argparse: --help (0) and usage errors (2)
         return e.code if isinstance(e.code, int) else EXIT_USAGE
     except (ValueError, OSError, RuntimeError, OverflowError, MemoryError) as e:
+        if _RECEIVED:  # e.g. pycolmap turns a signal during its import into RuntimeError
+            word, code = (("interrupted", EXIT_INTERRUPTED) if _RECEIVED[0] == signal.SIGINT
+                          else ("terminated", EXIT_TERMINATED))
+            print(f"angtri: {word}", file=sys.stderr)
+            return code
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"angtri: error: {msg}", file=sys.stderr)
         return EXIT_FAILURE

@@ -7,6 +7,7 @@ import struct
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -15,6 +16,7 @@ import pytest
 from conftest import FIXTURES
 
 PY = sys.executable
+SOURCES = [str(Path(__file__).resolve().parent.parent / d) + "/" for d in ("angtri", "cli")]
 
 
 def run(*args, timeout=120, **kw):
@@ -157,19 +159,34 @@ def test_signal_mid_run_leaves_nothing(tmp_path, sig, code, word):
     assert sorted(e.name for e in tmp_path.iterdir()) == []
 
 
-def test_signal_during_start_up(tmp_path):
-    # after the interpreter's own start-up (site, .pth files: a signal there
-    # is CPython's to report, before any of angtri runs), during angtri's
+@pytest.mark.parametrize("entry", [[PY, "-m", "angtri"], [str(Path(PY).parent / "angtri")]],
+                         ids=["python -m angtri", "console script"])
+def test_signal_during_start_up(tmp_path, entry):
+    """A signal during angtri's start-up (its imports, before main() runs):
+    one line, no traceback, nothing written. A signal inside the
+    interpreter's own start-up (site, .pth files), before any of angtri runs,
+    is CPython's to report: a traceback is tolerated only when none of its
+    frames is angtri's."""
+    if not Path(entry[0]).exists():
+        pytest.skip("console script not installed")
     bare = max(_wall([PY, "-c", "pass"]) for _ in range(3))
-    for delay in (0.05, 0.2, 0.5):
+    for delay in (0.0, 0.05, 0.2, 0.5):
         delay += bare
-        proc = subprocess.Popen([PY, "-m", "angtri", "retriangulate", str(FIXTURES / "pinhole_model"),
+        proc = subprocess.Popen([*entry, "retriangulate", str(FIXTURES / "pinhole_model"),
                                  "-o", str(tmp_path / "o"), "-q"], stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
-        assert "Traceback" not in err and len(err.strip().splitlines()) <= 1, err
+        frames = [ln for ln in err.splitlines() if ln.strip().startswith('File "')]
+        ours = [ln for ln in frames if any(f'"{d}' in ln for d in SOURCES)]
+        if "Traceback" in err:
+            assert not ours, err
+        else:
+            assert len(err.strip().splitlines()) <= 1, err
+            # -SIGINT: CPython ends by its own SIGINT when a KeyboardInterrupt went
+            # unhandled inside code that pycolmap's import ran (a shell sees 130)
+            assert proc.returncode in (0, 130, -signal.SIGINT), err
         assert not (tmp_path / "o").exists() or proc.returncode == 0
 
 
