@@ -646,43 +646,49 @@ def _angle_between(a0, a1, a2, b0, b1, b2):
 
 
 @njit(inline="always", cache=True, error_model="numpy", boundscheck=False, fastmath=_ANG_FM)
-def _rows_in(a_, a, m, buf, r):
-    """Columns of rows a .. a+m-1 of a_ (N, 3) into buf[r], buf[r+1],
-    buf[r+2]: one strided read and one contiguous write per loop (a loop
-    that writes all three rows at once measured 1.3x slower)."""
-    for j in range(3):
-        b = buf[r + j]
-        for k in range(m):
-            b[k] = a_[a + k, j]
+def _rows_in(flat, a, m, buf, r):
+    """Columns of rows a .. a+m-1 of an (N, 3) array, as its flat view, into
+    buf[r], buf[r+1], buf[r+2]: the constant stride of 3 lets LLVM vectorise
+    the de-interleave (2D indexing has a run-time stride; measured 1.6x
+    slower)."""
+    b0, b1, b2 = buf[r], buf[r + 1], buf[r + 2]
+    o = 3 * a
+    for k in range(m):
+        b0[k] = flat[o + 3 * k]
+        b1[k] = flat[o + 3 * k + 1]
+        b2[k] = flat[o + 3 * k + 2]
 
 
 @njit(**_ANG)
 def soa_angles(f0, f1, R, t, X, errors, parallax):
     """errors (N, 2) and parallax (N,) of points X (N, 3) in camera 1's frame:
-    angle(R f0, X - t), angle(f1, X) and angle(X - t, X)."""
+    angle(R f0, X - t), angle(f1, X) and angle(X - t, X). All C-contiguous."""
     n = f0.shape[0]
+    F0, F1, XX, E = f0.reshape(-1), f1.reshape(-1), X.reshape(-1), errors.reshape(-1)
     t0, t1, t2 = t[0], t[1], t[2]
+    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
     for ch in prange((n + CH - 1) // CH):
         a = ch * CH
         m = min(n, a + CH) - a
         buf, out = np.empty((9, CH)), np.empty((3, CH))
-        _rows_in(f0, a, m, buf, 0)
-        _rows_in(f1, a, m, buf, 3)
-        _rows_in(X, a, m, buf, 6)
+        _rows_in(F0, a, m, buf, 0)
+        _rows_in(F1, a, m, buf, 3)
+        _rows_in(XX, a, m, buf, 6)
+        o0, o1, o2 = out[0], out[1], out[2]
         for k in range(m):
             y0, y1, y2 = buf[0, k], buf[1, k], buf[2, k]
-            m0 = R[0, 0] * y0 + R[0, 1] * y1 + R[0, 2] * y2
-            m1 = R[1, 0] * y0 + R[1, 1] * y1 + R[1, 2] * y2
-            m2 = R[2, 0] * y0 + R[2, 1] * y1 + R[2, 2] * y2
+            m0 = r00 * y0 + r01 * y1 + r02 * y2
+            m1 = r10 * y0 + r11 * y1 + r12 * y2
+            m2 = r20 * y0 + r21 * y1 + r22 * y2
             x0, x1, x2 = buf[6, k], buf[7, k], buf[8, k]
             d0, d1, d2 = x0 - t0, x1 - t1, x2 - t2
-            out[0, k] = _angle_between(m0, m1, m2, d0, d1, d2)
-            out[1, k] = _angle_between(buf[3, k], buf[4, k], buf[5, k], x0, x1, x2)
-            out[2, k] = _angle_between(d0, d1, d2, x0, x1, x2)
-        for j in range(2):
-            b = out[j]
-            for k in range(m):
-                errors[a + k, j] = b[k]
-        b = out[2]
+            o0[k] = _angle_between(m0, m1, m2, d0, d1, d2)
+            o1[k] = _angle_between(buf[3, k], buf[4, k], buf[5, k], x0, x1, x2)
+            o2[k] = _angle_between(d0, d1, d2, x0, x1, x2)
         for k in range(m):
-            parallax[a + k] = b[k]
+            E[2 * (a + k)] = o0[k]
+            E[2 * (a + k) + 1] = o1[k]
+            parallax[a + k] = o2[k]
+

@@ -52,7 +52,7 @@ def kernels(n=2_000_000):
     P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
     P1 = np.hstack([R, t[:, None]])
     x0, x1 = np.ascontiguousarray(f0[:, :2].T), np.ascontiguousarray(f1[:, :2].T)
-    th = dict(max_error=math.radians(2), min_parallax=math.radians(1.5))
+    th = dict(max_error=math.radians(2), min_parallax=math.radians(1))  # issue 13
     runs = {"numpy": lambda: numpy_midpoint(soa0, soa1, R, t)}
     for m in angtri.METHODS:
         angtri.triangulate(f0[:10], f1[:10], R, t, m).errors  # load the compiled kernel
@@ -69,7 +69,7 @@ def kernels(n=2_000_000):
     base = n / best.pop("numpy")
     cv = n / best_of(lambda: cv2.triangulatePoints(P0, P1, x0, x1), 2)
     speeds = {m: n / v for m, v in best.items()}
-    print(f"one thread, N = {n:,}, thresholds on (2 deg, 1.5 deg), best of 7 interleaved rounds")
+    print(f"one thread, N = {n:,}, thresholds on (2 deg, 1 deg), best of 7 interleaved rounds")
     print(f"  numpy midpoint (SoA)     {base / 1e6:7.2f} M points/s")
     print(f"  cv2.triangulatePoints    {cv / 1e6:7.2f} M points/s")
     print(f"  {'method':<10}{'M pts/s':>9}{'x numpy mid':>13}{'target':>8}{'0.1 was':>9}"
