@@ -521,9 +521,8 @@ def _on_ray(x, j, s, e, inlier, dirs, centres, size):
     d0, d1, d2 = dirs[j, 0], dirs[j, 1], dirs[j, 2]
     c0, c1, c2 = centres[j, 0], centres[j, 1], centres[j, 2]
     lam = d0 * (x[0] - c0) + d1 * (x[1] - c1) + d2 * (x[2] - c2)
-    gp = np.zeros(3)
     if not lam > 0:
-        return False, gp, np.inf
+        return False, (0.0, 0.0, 0.0), np.inf
     f, _ = _criterion(c0 + lam * d0, c1 + lam * d1, c2 + lam * d2, s, e, inlier, dirs, centres,
                       0, 1.0, _KINK, j)
     for _ in range(30):
@@ -559,7 +558,7 @@ def _on_ray(x, j, s, e, inlier, dirs, centres, size):
     x[0], x[1], x[2] = c0 + lam * d0, c1 + lam * d1, c2 + lam * d2
     r = _derivatives(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK, j, 0)
     gd = r[0] * d0 + r[1] * d1 + r[2] * d2
-    gp[0], gp[1], gp[2] = r[0] - gd * d0, r[1] - gd * d1, r[2] - gd * d2
+    gp = (r[0] - gd * d0, r[1] - gd * d1, r[2] - gd * d2)
     # theta_j = 0 on the ray: its smoothed term is the kink's 1e-12
     return math.sqrt(gp[0] ** 2 + gp[1] ** 2 + gp[2] ** 2) * lam <= 1.0, gp, f + _KINK
 
@@ -581,15 +580,15 @@ def _ray_gradient(x, j, s, e, inlier, dirs, centres):
     """(|component normal to ray j of the others' gradient| n_j, that
     component (3)) at x's projection onto the ray: <= 1 where the point on
     the ray is a minimum of l1 in 3D."""
-    d = dirs[j]
-    lam = d[0] * (x[0] - centres[j, 0]) + d[1] * (x[1] - centres[j, 1]) + d[2] * (x[2] - centres[j, 2])
-    gp = np.zeros(3)
+    d0, d1, d2 = dirs[j, 0], dirs[j, 1], dirs[j, 2]
+    c0, c1, c2 = centres[j, 0], centres[j, 1], centres[j, 2]
+    lam = d0 * (x[0] - c0) + d1 * (x[1] - c1) + d2 * (x[2] - c2)
     if not lam > 0:
-        return np.inf, gp
-    y = centres[j] + lam * d
-    r = _derivatives(y[0], y[1], y[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK, j, 0)
-    gd = r[0] * d[0] + r[1] * d[1] + r[2] * d[2]
-    gp[0], gp[1], gp[2] = r[0] - gd * d[0], r[1] - gd * d[1], r[2] - gd * d[2]
+        return np.inf, (0.0, 0.0, 0.0)
+    r = _derivatives(c0 + lam * d0, c1 + lam * d1, c2 + lam * d2, s, e, inlier, dirs, centres,
+                     0, 1.0, _KINK, j, 0)
+    gd = r[0] * d0 + r[1] * d1 + r[2] * d2
+    gp = (r[0] - gd * d0, r[1] - gd * d1, r[2] - gd * d2)
     return math.sqrt(gp[0] ** 2 + gp[1] ** 2 + gp[2] ** 2) * lam, gp
 
 
@@ -602,7 +601,8 @@ def _leave_ray(x, j, gp, step, f, s, e, inlier, dirs, centres):
     is ~1/theta_j, so its steps would grow the distance by a few percent
     each. Returns the criterion at x."""
     gn = math.sqrt(gp[0] ** 2 + gp[1] ** 2 + gp[2] ** 2)
-    v = math.sqrt(((x - centres[j]) ** 2).sum())
+    v = math.sqrt((x[0] - centres[j, 0]) ** 2 + (x[1] - centres[j, 1]) ** 2
+                  + (x[2] - centres[j, 2]) ** 2)
     if not gn > 0 or not v > 0:
         return f
     t = step * v / gn
@@ -645,6 +645,7 @@ def _descend_l1(x, s, e, inlier, dirs, centres, size, n_in):
     round's end where they converge."""
     f, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK)
     tried = -1
+    xr = np.empty(3)   # the point on a ray, tried
     for rnd in range(10):
         j, th = _nearest_ray(x, s, e, inlier, dirs, centres)
         if j < 0:
@@ -652,7 +653,7 @@ def _descend_l1(x, s, e, inlier, dirs, centres, size, n_in):
         ratio, gp = _ray_gradient(x, j, s, e, inlier, dirs, centres)
         if j != tried and ratio <= 2.0:
             tried = j
-            xr = x.copy()
+            xr[:] = x
             optimal, gp, fr = _on_ray(xr, j, s, e, inlier, dirs, centres, size)
             if fr <= f:
                 x[:] = xr
