@@ -691,4 +691,3 @@ def soa_angles(f0, f1, R, t, X, errors, parallax):
             E[2 * (a + k)] = o0[k]
             E[2 * (a + k) + 1] = o1[k]
             parallax[a + k] = o2[k]
-
