@@ -22,14 +22,19 @@ def _take_signals():
     _signal.signal(_signal.SIGTERM, _early_exit)
 
 
-# When this import starts the command line (`angtri ...`, `python -m angtri`:
-# argv[0] is "-m" while the package is being located), take the signals first,
-# so that a Ctrl-C during start-up never prints a traceback.
-_argv = getattr(sys, "orig_argv", [])
-if (os.path.basename(sys.argv[0]) == "angtri" if sys.argv and sys.argv[0] != "-m" else
-        "-m" in _argv[:-1] and _argv[_argv.index("-m") + 1] in ("angtri", "angtri.cli", "angtri.cli.main")):
+def _starts_command_line():
+    """Whether this import is the command line's start: the `angtri` script,
+    or `python -m angtri` (argv[0] is "-m" while the package is located)."""
+    if sys.argv and sys.argv[0] != "-m":
+        return os.path.basename(sys.argv[0]) == "angtri"
+    argv = getattr(sys, "orig_argv", [])
+    return "-m" in argv[:-1] and argv[argv.index("-m") + 1] in ("angtri", "angtri.cli", "angtri.cli.main")
+
+
+# Take the signals first there, so that a Ctrl-C during start-up never prints
+# a traceback.
+if _starts_command_line():
     _take_signals()
-del _argv
 
 # pycolmap 4.2.1's wheel and Python's zlib module clash: if pycolmap loads
 # before zlib, the first zlib compression aborts the process (free(): invalid

@@ -330,6 +330,13 @@ def _on_signal(signum, frame):
     raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
 
 
+def _stopped(signum):
+    """One line for a signal taken; its exit code."""
+    interrupted = signum == signal.SIGINT
+    print(f"angtri: {'interrupted' if interrupted else 'terminated'}", file=sys.stderr)
+    return EXIT_INTERRUPTED if interrupted else EXIT_TERMINATED
+
+
 def _own_signals():
     # pycolmap (glog) installs a native failure handler for SIGTERM that
     # dumps a stack and can deadlock; ours replaces it after each import.
@@ -374,19 +381,14 @@ def main(argv=None):
         _compile_notice(args)
         globals()[COMMANDS[args.command]](args)
     except KeyboardInterrupt:
-        print("angtri: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return _stopped(signal.SIGINT)
     except Terminated:
-        print("angtri: terminated", file=sys.stderr)
-        return EXIT_TERMINATED
+        return _stopped(signal.SIGTERM)
     except SystemExit as e:  # argparse: --help (0) and usage errors (2)
         return e.code if isinstance(e.code, int) else EXIT_USAGE
     except (ValueError, OSError, RuntimeError, OverflowError, MemoryError) as e:
         if _RECEIVED:  # e.g. pycolmap turns a signal during its import into RuntimeError
-            word, code = (("interrupted", EXIT_INTERRUPTED) if _RECEIVED[0] == signal.SIGINT
-                          else ("terminated", EXIT_TERMINATED))
-            print(f"angtri: {word}", file=sys.stderr)
-            return code
+            return _stopped(_RECEIVED[0])
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"angtri: error: {msg}", file=sys.stderr)
         return EXIT_FAILURE
