@@ -94,8 +94,12 @@ class _Reader:
 
 
 def _lines(path: Path):
+    return _text_lines(path, path.read_bytes())
+
+
+def _text_lines(path, raw):
     try:
-        text = path.read_text()
+        text = raw.decode()
     except UnicodeDecodeError:
         raise ModelError(f"{path}: not a text file") from None
     return text.splitlines()
@@ -188,19 +192,138 @@ def _read_images(path: Path, fmt):
         iid = _num(tok[0], path, ln, int)
         qt = np.array([_num(v, path, ln) for v in tok[1:8]])
         cid = _num(tok[8], path, ln, int)
-        pts = lines[i].split() if i < len(lines) else []
+        text = lines[i] if i < len(lines) else ""
         i += 1
-        if len(pts) % 3:
-            raise ModelError(f"{path}: line {ln + 1}: POINTS2D must be triples X Y POINT3D_ID")
-        try:
-            a = np.array(pts, dtype=np.float64).reshape(-1, 3)
-            ids = np.array([int(v) for v in pts[2::3]], dtype=np.int64)
-        except ValueError:
-            raise ModelError(f"{path}: line {ln + 1}: POINTS2D holds something not a number") from None
+        xy, ids = _points2D_text(text) or _points2D_text_by_token(path, ln + 1, text)
         if iid in imgs:
             raise ModelError(f"{path}: image id {iid} appears twice")
-        imgs[iid] = (qt[:4], qt[4:], cid, tok[9], a[:, :2].copy(), ids.astype(np.uint64))
+        imgs[iid] = (qt[:4], qt[4:], cid, tok[9], xy, ids)
     return imgs
+
+
+# --- text models in one pass ---------------------------------------------------------
+# `_scan_numbers` reads the numbers of points3D.txt (or of one POINTS2D line)
+# in one pass over its bytes: integers exactly, floating-point tokens copied
+# out for Python's own correctly rounded float(). Anything it does not expect
+# (a sign, a non-ASCII byte, a line break other than \n or \r\n, a token
+# that is not a number) sends the file to the token-by-token parse, which
+# then names the line at fault or reads it as before.
+
+@njit(cache=True)
+def _scan_numbers(b, points2D):
+    """(tokens per data line, the integer tokens, the other tokens joined by
+    spaces, ok) of the text `b` (uint8): comment and blank lines skipped;
+    integer columns are those of points3D.txt (POINT3D_ID, R, G, B and the
+    track) or, with points2D (one line, no comments), every third
+    (POINT3D_ID, -1 allowed)."""
+    n = len(b)
+    ntok = np.zeros(n // 2 + 1, np.int64)
+    ints = np.empty(n // 2 + 1, np.int64)
+    fbuf = np.empty(n + 1, np.uint8)
+    L = K = F = 0
+    t = 0
+    start, comment = True, False
+    i = 0
+    fail = (np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.uint8), False)
+    while i <= n:
+        c = b[i] if i < n else 10
+        if c >= 128 or c == 11 or c == 12 or 28 <= c <= 31 or (c == 13 and (i + 1 >= n or b[i + 1] != 10)):
+            return fail
+        if c == 10:
+            if t:
+                ntok[L] = t
+                L += 1
+            t, start, comment = 0, True, False
+            i += 1
+            continue
+        if comment or c == 32 or c == 9 or c == 13:
+            i += 1
+            continue
+        if start and c == 35 and not points2D:   # '#': a comment line
+            comment = True
+            i += 1
+            continue
+        start = False
+        j = i
+        while j < n and b[j] > 32 and b[j] < 128:
+            j += 1
+        if points2D:
+            whole = t % 3 == 2
+        else:
+            whole = t == 0 or 4 <= t <= 6 or t >= 8
+        if whole:
+            neg = points2D and b[i] == 45   # '-'
+            k = i + 1 if neg else i
+            if k == j or j - k > 18:   # below 10^18: exact in int64
+                return fail
+            v = 0
+            for m in range(k, j):
+                d = np.int64(b[m]) - 48
+                if d < 0 or d > 9:
+                    return fail
+                v = v * 10 + d
+            ints[K] = -v if neg else v
+            K += 1
+        else:
+            fbuf[F:F + j - i] = b[i:j]
+            fbuf[F + j - i] = 32
+            F += j - i + 1
+        t += 1
+        i = j
+    return ntok[:L].copy(), ints[:K].copy(), fbuf[:F].copy(), True
+
+
+def _floats(buf):
+    """float() of each space-separated token of `buf` (uint8); None where one is
+    not a number."""
+    try:
+        return np.array(buf.tobytes().split(), np.float64)
+    except ValueError:
+        return None
+
+
+def _points2D_text(text):
+    """(xy (n, 2), point3D ids (n,) uint64, -1 as 2^64-1) of a POINTS2D line;
+    None where it is off (the parse by token below names it)."""
+    n, ints, fl, ok = _scan_numbers(np.frombuffer(text.encode(), np.uint8), True)
+    xy = _floats(fl) if ok and len(n) <= 1 and (not len(n) or n[0] % 3 == 0) else None
+    if xy is None or len(xy) != 2 * len(ints):
+        return None
+    return xy.reshape(-1, 2), ints.astype(np.uint64)
+
+
+def _points2D_text_by_token(path, ln, text):
+    pts = text.split()
+    if len(pts) % 3:
+        raise ModelError(f"{path}: line {ln}: POINTS2D must be triples X Y POINT3D_ID")
+    try:
+        a = np.array(pts, dtype=np.float64).reshape(-1, 3)
+        ids = [int(v) for v in pts[2::3]]
+    except ValueError:
+        raise ModelError(f"{path}: line {ln}: POINTS2D holds something not a number") from None
+    if not all(-2**63 <= v < 2**64 for v in ids):
+        raise ModelError(f"{path}: line {ln}: a POINT3D_ID out of range")
+    return a[:, :2].copy(), np.array([v % 2**64 for v in ids], np.uint64)   # -1: 2^64 - 1
+
+
+def _points3D_text(raw):
+    """points3D.txt's arrays from its bytes in one pass; None where any line is
+    off (the line-by-line parse below then names it)."""
+    n, ints, fl, ok = _scan_numbers(np.frombuffer(raw, np.uint8), False)
+    if not ok or ((n < 8) | (n % 2 == 1)).any():
+        return None
+    f = _floats(fl)
+    if f is None or len(f) != 4 * len(n):
+        return None
+    per = n - 4   # integers per line: id, r, g, b and the track
+    first = np.cumsum(per) - per
+    col = np.arange(len(ints)) - np.repeat(first, per)
+    rgb, el = ints[first[:, None] + np.arange(1, 4)], ints[col >= 4]
+    if (rgb > 255).any() or (el >= 2**32).any():
+        return None
+    ptr = np.concatenate([[0], np.cumsum((n - 8) // 2)]).astype(np.int64)
+    return (ints[first].astype(np.uint64), f.reshape(-1, 4)[:, :3].copy(), rgb.astype(np.uint8), ptr,
+            el.astype(np.uint32).reshape(-1, 2))
 
 
 @njit(cache=True)
@@ -246,8 +369,13 @@ def _read_points3D(path: Path, fmt):
         el = np.empty((M, 2), np.uint32)
         _gather_points3D(buf, head, length, ptr, ids, xyz, rgb, el)
         return ids, xyz, rgb, ptr, el
+    raw = path.read_bytes()
+    return _points3D_text(raw) or _points3D_text_by_line(path, _text_lines(path, raw))
+
+
+def _points3D_text_by_line(path, lines):
     ids, xyz, rgb, lens, els = [], [], [], [], []
-    for ln, s in _data_lines(_lines(path)):
+    for ln, s in _data_lines(lines):
         tok = s.split()
         if len(tok) < 8 or (len(tok) - 8) % 2:
             raise ModelError(f"{path}: line {ln}: a point needs POINT3D_ID X Y Z R G B ERROR and "
@@ -593,6 +721,25 @@ def _cameras_bin(cams):
     return b"".join(out)
 
 
+def _trivial_rigs_frames_bin(cams, imgs):
+    """rigs.bin and frames.bin of a model that has none (a text model without
+    rigs.txt and frames.txt), as COLMAP makes them on reading it: one rig per
+    camera (id = camera id, the camera its reference sensor) and one frame per
+    image (id = image id, the image's pose as written, its one data item the
+    image)."""
+    rigs = [np.uint64(len(cams)).tobytes()]
+    rigs += [struct.pack("<IIII", cid, 1, _CAMERA_SENSOR, cid) for cid in sorted(cams)]
+    frames = [np.uint64(len(imgs)).tobytes()]
+    for iid in sorted(imgs):
+        q, t, cid = imgs[iid][:3]
+        frames.append(struct.pack("<II", iid, cid) + np.concatenate([q, t]).astype("<f8").tobytes()
+                      + struct.pack("<IIIQ", 1, _CAMERA_SENSOR, cid, iid))
+    return b"".join(rigs), b"".join(frames)
+
+
+_CAMERA_SENSOR = 0   # COLMAP's SensorType::CAMERA
+
+
 def _write_images_bin(path, imgs, points2D):
     """images.bin, streamed image by image (no copy of the whole file in
     memory). points2D: {image_id: (xy (n, 2), point3D_ids (n,) uint64)}."""
@@ -640,8 +787,9 @@ def _points3D_bin(ids, xyz, rgb, err, ptr, el):
 def write_binary(folder, source, files, points2D, points3D):
     """Write a binary model into `folder`: cameras and poses as read from
     `source` (`files = read_files(source)`; rigs.bin and frames.bin copied
-    byte for byte from a binary model, or converted by pycolmap from a text
-    one), `points2D` {image_id: (xy, point3D_ids uint64, 2^64-1 for none)}
+    byte for byte from a binary model, made as COLMAP makes them for a text
+    model that has none, or converted by pycolmap from rigs.txt and
+    frames.txt), `points2D` {image_id: (xy, point3D_ids uint64, 2^64-1 for none)}
     and `points3D` (ids, xyz, rgb, error, ptr, elements (image_id,
     point2D_idx))."""
     import shutil
@@ -654,6 +802,10 @@ def write_binary(folder, source, files, points2D, points3D):
         for f in ("rigs.bin", "frames.bin"):
             if (source / f).is_file():
                 shutil.copyfile(source / f, folder / f)
+    elif files["format"] == "txt" and not any((source / f).is_file() for f in ("rigs.txt", "frames.txt")):
+        rigs, frames = _trivial_rigs_frames_bin(files["cameras"], files["images"])
+        (folder / "rigs.bin").write_bytes(rigs)
+        (folder / "frames.bin").write_bytes(frames)
     elif (source / "frames.txt").is_file() or files["format"] == "txt":
         rec = pycolmap.Reconstruction(str(source))
         with tempfile.TemporaryDirectory(prefix="angtri-") as tmp:

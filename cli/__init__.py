@@ -2,7 +2,11 @@
 `python -m angtri`: it takes SIGINT and SIGTERM before the command line's
 imports (angtri/__init__ already did, when it started the process), so a
 signal during start-up ends the process with one line and the usual exit code
-(nothing is written yet), never a traceback."""
+(nothing is written yet), never a traceback. When the command is done it
+ends the process at once: its outputs are closed and in place by then, and
+Python's own teardown of numba, LLVM and pycolmap took 0.4-0.5 s more.
+"""
+import os
 import sys
 
 from .. import _take_signals
@@ -11,7 +15,13 @@ from .. import _take_signals
 def run(argv=None):
     _take_signals()
     from .main import main  # main() replaces both handlers with its own
-    return main(argv)
+    code = main(argv)
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):   # a closed or broken pipe: nothing left to say
+        pass
+    os._exit(code)
 
 
 if __name__ == "__main__":

@@ -366,6 +366,22 @@ def _compile_notice(args):
         print("angtri: compiling kernels (first run only, up to a minute)", file=sys.stderr)
 
 
+def _numba_without_scipy():
+    """numba's first compile or cache load imports scipy.linalg (0.3-0.5 s
+    here, a third of its start-up) only to learn whether np.dot in jitted code
+    may call BLAS. No kernel of angtri's does, so the command line tells
+    numba there is none; the library, imported by a user, leaves numba as it
+    is."""
+    name = "scipy.linalg.cython_blas"
+    if name in sys.modules or "numba.np.arraymath" in sys.modules:
+        return
+    sys.modules[name] = None   # a failed import, for this one look-up
+    try:
+        import numba.np.arraymath  # noqa: F401
+    finally:
+        del sys.modules[name]
+
+
 COMMANDS = {"retriangulate": "cmd_retriangulate", "pair": "cmd_pair",
             "evaluate": "cmd_evaluate", "triangulate": "cmd_triangulate"}
 
@@ -378,6 +394,7 @@ def main(argv=None):
         _quiet_warnings()
         import pycolmap  # noqa: F401  (angtri loaded zlib first; see angtri/__init__)
         _own_signals()
+        _numba_without_scipy()
         _compile_notice(args)
         globals()[COMMANDS[args.command]](args)
     except KeyboardInterrupt:

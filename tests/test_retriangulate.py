@@ -248,6 +248,37 @@ def test_written_model_equals_pycolmaps_own(tmp_path):
             assert pa == pb
 
 
+def test_text_model_without_rigs_gets_colmaps_own_rigs_and_frames(tmp_path):
+    """A text model without rigs.txt and frames.txt (COLMAP before 3.12,
+    Lund door): angtri writes rigs.bin and frames.bin itself, byte for byte
+    as pycolmap's writer makes them for that model, here with three cameras,
+    one of them unused, and images out of id order."""
+    import shutil
+    import pycolmap
+    from angtri.pipeline import run_retriangulate
+    from conftest import FIXTURES
+    model = tmp_path / "m"
+    shutil.copytree(FIXTURES / "pinhole_model", model, ignore=shutil.ignore_patterns("rigs.txt", "frames.txt"))
+    cams = (model / "cameras.txt").read_text().splitlines()
+    line = [ln for ln in cams if ln and not ln.startswith("#")][0].split()
+    cams += [" ".join(["7"] + line[1:]), " ".join(["3"] + line[1:])]
+    (model / "cameras.txt").write_text("\n".join(cams) + "\n")
+    lines = (model / "images.txt").read_text().splitlines()
+    head = [i for i, ln in enumerate(lines) if ln and not ln.startswith("#")][::2]
+    for n, i in enumerate(head):
+        tok = lines[i].split(" ")
+        tok[8] = "7" if n % 2 else tok[8]
+        lines[i] = " ".join(tok)
+    blocks = [lines[i:i + 2] for i in head]
+    (model / "images.txt").write_text("\n".join(lines[:head[0]] + sum(blocks[::-1], [])) + "\n")
+    run_retriangulate(model, tmp_path / "out")
+    rec = pycolmap.Reconstruction(str(model))
+    assert {rec.images[i].camera_id for i in rec.images} == {1, 7}
+    rec.write_binary(str(tmp_path))
+    for f in ("rigs.bin", "frames.bin"):
+        assert (tmp_path / "out" / "sparse" / f).read_bytes() == (tmp_path / f).read_bytes(), f
+
+
 def test_tracks_in_chunks_equal_one_pass(monkeypatch):
     """The pairwise stage runs over chunks of tracks to bound its memory;
     the chunk size must not change any result."""

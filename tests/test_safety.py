@@ -479,3 +479,95 @@ def test_extreme_ids_in_a_binary_model(tmp_path):
         v = load_ply(f)["metadata"]["_ply_raw"]["vertex"]["data"]
     full = (v["point3D_id_hi"].astype(np.uint64) << np.uint64(32)) | v["point3D_id_lo"].astype(np.uint64)
     assert {2**63 + 1, 2**64 - 3} <= set(int(i) for i in full)
+
+
+def _files_as_pycolmap_reads(rec):
+    """points3D {id: (xyz, rgb, track)} and images {id: (xy, point3D ids)}
+    of a pycolmap.Reconstruction."""
+    pts = {int(i): (np.asarray(p.xyz), np.asarray(p.color),
+                    [(e.image_id, e.point2D_idx) for e in p.track.elements])
+           for i, p in rec.points3D.items()}
+    ims = {int(i): (np.array([p.xy for p in im.points2D]).reshape(-1, 2),
+                    [p.point3D_id if p.has_point3D() else 2**64 - 1 for p in im.points2D])
+           for i, im in rec.images.items()}
+    return pts, ims
+
+
+def _files_as_angtri_reads(model):
+    from angtri import colmap
+    files = colmap.read_files(model)
+    ids, xyz, rgb, ptr, el, _ = files["points3D"]
+    pts = {int(i): (xyz[k], rgb[k], [tuple(map(int, e)) for e in el[ptr[k]:ptr[k + 1]]])
+           for k, i in enumerate(ids)}
+    ims = {i: (v[4], [int(p) for p in v[5]]) for i, v in files["images"].items()}
+    return pts, ims
+
+
+def _same_files(a, b):
+    assert a[0].keys() == b[0].keys() and a[1].keys() == b[1].keys()
+    for i in a[0]:
+        assert np.array_equal(a[0][i][0], b[0][i][0]) and np.array_equal(a[0][i][1], b[0][i][1])
+        assert a[0][i][2] == b[0][i][2]
+    for i in a[1]:
+        assert np.array_equal(a[1][i][0], b[1][i][0]) and a[1][i][1] == b[1][i][1]
+
+
+def test_text_models_read_exactly_as_pycolmap_reads_them(tmp_path):
+    """The one-pass text reader (integers exact, floats by Python's float)
+    gives the arrays pycolmap's parser gives: bit for bit, on models with
+    comments between the lines, CRLF line ends, tabs, and point ids of
+    2^53 + 1 (read in the one pass, not a float64) and 2^62 + 5 (19 digits:
+    the line-by-line parse); COLMAP reads images.txt's ids as int64."""
+    from angtri import colmap
+    d = _text_model(tmp_path, "plain")
+    assert colmap._points3D_text((d / "points3D.txt").read_bytes()) is not None   # the fast path
+    truth = _files_as_pycolmap_reads(pycolmap.Reconstruction(str(d)))
+    _same_files(_files_as_angtri_reads(d), truth)
+    for name, edit in (("crlf", lambda t: t.replace("\n", "\r\n")),
+                       ("comments", lambda t: t.replace("\n", "\n# a comment 1 2 3\n\n   # indented\n")),
+                       ("tabs", lambda t: t.replace(" ", "\t"))):
+        m = _text_model(tmp_path, name)
+        p = m / "points3D.txt"
+        p.write_bytes(edit(p.read_text()).encode())
+        _same_files(_files_as_angtri_reads(m), truth)
+    m = _text_model(tmp_path, "big_ids")
+    big = {"1": str(2**53 + 1), "2": str(2**62 + 5)}
+    _edit_line(m / "points3D.txt", 0, lambda ln: " ".join([big["1"]] + ln.split()[1:]))
+    _edit_line(m / "points3D.txt", 1, lambda ln: " ".join([big["2"]] + ln.split()[1:]))
+    lines = (m / "images.txt").read_text().splitlines()
+    for i in [i for i, ln in enumerate(lines) if ln and not ln.startswith("#")][1::2]:
+        t = lines[i].split()
+        t[2::3] = [big.get(v, v) for v in t[2::3]]
+        lines[i] = " ".join(t)
+    (m / "images.txt").write_text("\n".join(lines) + "\n")
+    got = _files_as_angtri_reads(m)
+    assert {2**53 + 1, 2**62 + 5} <= set(got[0])
+    _same_files(got, _files_as_pycolmap_reads(pycolmap.Reconstruction(str(m))))
+
+
+@pytest.mark.realdata
+def test_lund_door_text_model_reads_exactly_as_pycolmap_reads_it(realdata):
+    from angtri import colmap
+    lund = realdata / "lund_door_colmap" / "colmap_ground_truth"
+    assert colmap._points3D_text((lund / "points3D.txt").read_bytes()) is not None
+    _same_files(_files_as_angtri_reads(lund), _files_as_pycolmap_reads(pycolmap.Reconstruction(str(lund))))
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda ln: " ".join(ln.split()[:1] + ["1.2.3"] + ln.split()[2:]), "not a number"),
+    (lambda ln: ln + " +1 0", None),   # int() reads "+1": the line-by-line parse takes it
+    (lambda ln: ln + " 1 -1", "out of range"),
+    (lambda ln: ln + " 1", "a point needs"),
+])
+def test_odd_points3D_lines_go_to_the_line_by_line_parse(tmp_path, edit, message):
+    """What the one-pass reader does not expect, the line-by-line parse
+    reads (int() takes "+1") or names, with its line."""
+    from angtri import colmap
+    d = _text_model(tmp_path)
+    _edit_line(d / "points3D.txt", 3, edit)
+    assert colmap._points3D_text((d / "points3D.txt").read_bytes()) is None
+    if message is None:
+        assert colmap.read_files(d)["points3D"][4].shape[0] > 0
+    else:
+        with pytest.raises(colmap.ModelError, match=f"line .*{message}"):
+            colmap.read_files(d)
