@@ -106,8 +106,15 @@ class Observations:
         return np.repeat(np.arange(len(self.ptr) - 1), self.track_lengths)
 
     def by_camera(self):
-        """(camera id, rows) for each camera that has observations."""
-        return colmap.group(self.camera_ids)
+        """(camera id, rows) for each camera that has observations; rows is
+        slice(None) where one camera has them all (no index array, no
+        gathers)."""
+        return self._camera_rows
+
+    @cached_property
+    def _camera_rows(self):
+        groups = colmap.group(self.camera_ids)
+        return [(groups[0][0], slice(None))] if len(groups) == 1 else groups
 
     def cam_points(self, X, rows=None):
         """Points X (len(rows), 3), world, in the frames of observations `rows`."""
@@ -127,14 +134,16 @@ def _to_cam(R, t, idx, X):
 
 
 @njit(parallel=True, cache=True)
-def _to_world(R, idx, v):
-    """R[idx]^T v row-wise: camera-frame vectors v to the world frame."""
-    out = np.empty_like(v)
+def _to_world(R, C, idx, v):
+    """(R[idx]^T v row-wise: camera-frame vectors v in the world frame,
+    C[idx]: each row's camera centre), in one pass."""
+    out, centres = np.empty_like(v), np.empty_like(v)
     for m in prange(len(idx)):
         k = idx[m]
         for i in range(3):
             out[m, i] = R[k, 0, i] * v[m, 0] + R[k, 1, i] * v[m, 1] + R[k, 2, i] * v[m, 2]
-    return out
+            centres[m, i] = C[k, i]
+    return out, centres
 
 
 def pose_arrays(rigid):
@@ -155,15 +164,16 @@ def observations(rec: pycolmap.Reconstruction, arrays=None) -> Observations:
     poses = [pose_arrays(rec.images[int(i)].cam_from_world()) for i in iids]
     Ri = np.array([p[0] for p in poses]).reshape(-1, 3, 3)
     ti = np.array([p[1] for p in poses]).reshape(-1, 3)
-    camera_ids = np.array([rec.images[int(i)].camera_id for i in iids], np.int64).reshape(-1)[pos]
+    image_cameras = np.array([rec.images[int(i)].camera_id for i in iids], np.int64).reshape(-1)
+    camera_ids = image_cameras[pos]
     xy = a["xy"]
-    rays = np.empty((len(xy), 3))
-    for cid, rows in colmap.group(camera_ids):
-        if len(rows) == len(xy):  # one camera: no gathers
-            rows = slice(None)
-        rays[rows] = cam_rays(rec.cameras[cid], xy[rows])
-    dirs = _to_world(Ri, pos, rays)
-    centres = -np.einsum("nji,nj->ni", Ri, ti)[pos]              # -R^T t
+    if len(np.unique(image_cameras)) == 1:   # one camera: no gathers, no copy
+        rays = np.ascontiguousarray(cam_rays(rec.cameras[int(image_cameras[0])], xy))
+    else:
+        rays = np.empty((len(xy), 3))
+        for cid, rows in colmap.group(camera_ids):
+            rays[rows] = cam_rays(rec.cameras[cid], xy[rows])
+    dirs, centres = _to_world(Ri, -np.einsum("nji,nj->ni", Ri, ti), pos, rays)   # centres -R^T t
     return Observations(a["point_ids"], a["ptr"], image_ids, a["point2D_idx"], xy, rays,
                         dirs, centres, pos, Ri, ti, camera_ids, a["xyz"], a["rgb"])
 
@@ -182,8 +192,6 @@ def reprojection_errors(rec, obs: Observations, points, track_of=None):
         xc = obs.cam_points(X[track_of])
     err = np.empty(len(xc))
     for cid, rows in obs.by_camera():
-        if len(rows) == len(xc):  # one camera: no gathers
-            rows = slice(None)
         uv = project(cameras[cid], xc[rows])   # NaN in, NaN out
         err[rows] = _distance(uv, obs.xy[rows])
     return err
@@ -193,7 +201,8 @@ def reprojection_errors(rec, obs: Observations, points, track_of=None):
 def _distance(a, b):
     out = np.empty(len(a))
     for m in prange(len(a)):
-        out[m] = math.hypot(a[m, 0] - b[m, 0], a[m, 1] - b[m, 1])
+        dx, dy = a[m, 0] - b[m, 0], a[m, 1] - b[m, 1]
+        out[m] = math.sqrt(dx * dx + dy * dy)   # pixel offsets: no overflow for hypot to guard
     return out
 
 
@@ -274,8 +283,6 @@ def pixel_metric(cameras, obs: Observations, step=1e-6):
     U = np.empty((3, len(r), 2))
     for cid, rows in obs.by_camera():
         cam = cameras[cid]
-        if len(rows) == len(r):  # one camera: no gathers
-            rows = slice(None)
         rr = r[rows]
         U[0, rows] = project(cam, rr, check_cheirality=False)
         U[1, rows] = project(cam, rr + step * e1[rows], check_cheirality=False)
@@ -284,6 +291,7 @@ def pixel_metric(cameras, obs: Observations, step=1e-6):
     bad = _metric(U, step, e1, e2, obs.image_R, obs.image_index, G)
     if bad.any():
         for cid, rows in obs.by_camera():
+            rows = np.arange(len(r))[rows]
             good, sel = rows[~bad[rows]], rows[bad[rows]]
             if not len(sel):
                 continue

@@ -214,20 +214,38 @@ def _scatter_tracks(ptr, inlier, is_kept, point_ids, image_ids, p2d, pos, first,
 def per_image_rows(rec, obs, inlier, rep_err, ang_err):
     """Rows of the per-image table: name, observations, kept, dropped, mean
     reprojection (px) and angular (deg) error of the kept ones (finite
-    values); worst first. Sums per image in one pass each (np.bincount)."""
+    values); worst first. The sums per image in one pass."""
     idx, n_img = obs.image_index, len(obs.image_R)
     ids = np.zeros(n_img, np.int64)
     ids[idx] = obs.image_ids
-    count = lambda w=None: np.bincount(idx, w, minlength=n_img)  # noqa: E731
-    n, k = count(), count(inlier)
+    n, k, se, ne, sa, na = _per_image_sums(idx, inlier, rep_err, ang_err, n_img)
     with np.errstate(invalid="ignore", divide="ignore"):
-        fe, fa = inlier & np.isfinite(rep_err), inlier & np.isfinite(ang_err)
-        me = count(np.where(fe, rep_err, 0.0)) / count(fe)
-        ma = np.degrees(count(np.where(fa, ang_err, 0.0)) / count(fa))
+        me, ma = se / ne, np.degrees(sa / na)
     rows = [(rec.images[int(ids[i])].name, int(n[i]), int(k[i]), int(n[i] - k[i]), float(me[i]),
              float(ma[i])) for i in np.flatnonzero(n)]
     rows.sort(key=lambda x: -x[4] if np.isfinite(x[4]) else 0)
     return [(n, o, k, d, f"{e:.3f}", f"{a:.4f}") for n, o, k, d, e, a in rows]
+
+
+@njit(cache=True)
+def _per_image_sums(idx, inlier, rep, ang, n_img):
+    """Per image: observations, inliers, and the sum and count of the
+    inliers' finite reprojection and angular errors."""
+    n, k = np.zeros(n_img, np.int64), np.zeros(n_img, np.int64)
+    ne, na = np.zeros(n_img, np.int64), np.zeros(n_img, np.int64)
+    se, sa = np.zeros(n_img), np.zeros(n_img)
+    for m in range(len(idx)):
+        i = idx[m]
+        n[i] += 1
+        if inlier[m]:
+            k[i] += 1
+            if math.isfinite(rep[m]):
+                se[i] += rep[m]
+                ne[i] += 1
+            if math.isfinite(ang[m]):
+                sa[i] += ang[m]
+                na[i] += 1
+    return n, k, se, ne, sa, na
 
 
 def cloud_views(X, value, label):

@@ -1,6 +1,9 @@
 """Compile and cache angtri's numba kernels (`make install` runs it), so that
 a user's first command does not sit still for tens of seconds compiling:
-`python -m angtri.warmup`."""
+`python -m angtri.warmup`. It also writes the bytecode of angtri's own
+modules, which an editable install (and PYTHONDONTWRITEBYTECODE) leaves
+unwritten: 0.1-0.15 s of every command's start-up otherwise."""
+import compileall
 import tempfile
 from pathlib import Path
 
@@ -24,9 +27,13 @@ def main():
         from angtri.pair import run_pair
         from angtri.pipeline import run_retriangulate
         with tempfile.TemporaryDirectory() as tmp:
-            run_retriangulate(FIXTURES / "pinhole_model", Path(tmp) / "r")
+            run_retriangulate(FIXTURES / "pinhole_model", Path(tmp) / "r")   # text
+            run_retriangulate(Path(tmp) / "r" / "sparse", Path(tmp) / "b")   # binary
             p = FIXTURES / "pair_fisheye"
             run_pair(p / "image0.jpg", p / "image1.jpg", Path(tmp) / "p", pose=p / "pose.json")
+    import angtri.cli
+    for package in (angtri, angtri.cli):
+        compileall.compile_dir(str(Path(package.__file__).resolve().parent), quiet=1)
     print("angtri: kernels compiled and cached")
 
 

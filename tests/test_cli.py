@@ -154,3 +154,21 @@ def test_bad_input_fails_cleanly(tmp_path):
         assert len(lines) == 1 and lines[0].startswith("angtri: error:"), (name, p.stderr)
         assert "Traceback" not in p.stderr
         assert not out.exists(), name
+
+
+def test_start_up_skips_scipy_and_leaves_it_importable(tmp_path):
+    """numba's first load imports scipy.linalg (a third of its start-up)
+    only to probe for BLAS, which no angtri kernel calls: the command line
+    skips that import, and scipy.linalg still imports afterwards."""
+    p = subprocess.run([sys.executable, "-X", "importtime", "-m", "angtri", "retriangulate",
+                        FIXTURES / "pinhole_model", "-o", tmp_path / "o", "-q"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    imported = {ln.split("|")[-1].strip() for ln in p.stderr.splitlines() if ln.startswith("import time:")}
+    assert "numba.np.arraymath" in imported and "pycolmap" in imported
+    assert "scipy.linalg" not in imported
+    assert (tmp_path / "o" / "sparse" / "points3D.bin").is_file()
+    code = ("from angtri.cli.main import _numba_without_scipy as f; f(); "
+            "import numba.np.arraymath as m, scipy.linalg.cython_blas; print(m._HAVE_BLAS)")
+    q = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert q.returncode == 0 and q.stdout.strip() == "False", q.stderr[-2000:]
