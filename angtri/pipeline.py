@@ -98,6 +98,7 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     step("measuring errors")
     original = obs.xyz
     ang_in = track_errors(original, obs)
+    np.degrees(ang_in, out=ang_in)   # the report's unit, in place: 80 MB at 10 M observations
     rep_in = reprojection_errors(rec, obs, original)
     rep_ours = reprojection_errors(rec, obs, np.nan_to_num(tr.points))
     row_track = obs.row_track
@@ -105,6 +106,8 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     n_in = np.bincount(row_track, tr.inlier, minlength=len(tr.kept))
     rep_mean = np.bincount(row_track, np.where(tr.inlier, rep_ours, 0.0), minlength=len(tr.kept))
     rep_mean = rep_mean / np.maximum(n_in, 1)
+    ours_ang, ours_rep = tr.errors[tr.inlier], rep_ours[tr.inlier]   # copies: degrees in place
+    np.degrees(ours_ang, out=ours_ang)
     timing["errors"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -130,10 +133,10 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
         "images": None if images is None else {
             "found": len(files), "missing": len(missing), "unreadable": len(unreadable),
             "missing_names": (missing + unreadable)[:50]},
-        "input": {"angular_error_deg": report.stats(ang_in, DEG),
+        "input": {"angular_error_deg": report.stats(ang_in),
                   "reprojection_error_px": report.stats(rep_in)},
-        "ours": {"angular_error_deg": report.stats(tr.errors[tr.inlier], DEG),
-                 "reprojection_error_px": report.stats(rep_ours[tr.inlier])},
+        "ours": {"angular_error_deg": report.stats(ours_ang),
+                 "reprojection_error_px": report.stats(ours_rep)},
         "ours_all_observations_of_kept_tracks": {
             "angular_error_deg": report.stats(tr.errors[kept_rows], DEG),
             "reprojection_error_px": report.stats(rep_ours[kept_rows])},
@@ -149,7 +152,8 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
         timing["write"] = time.perf_counter() - t
         t = time.perf_counter()
         timing["total"] = t - t_start   # so far; the final figure goes into report.json
-        _html(tmp / "report.html", rep, rec, ang_in, rep_in, tr, rep_ours, obs, n_in, rep_mean)
+        _html(tmp / "report.html", rep, rec, (ang_in, ours_ang), (rep_in, ours_rep), tr, rep_ours, obs,
+              n_in, rep_mean)
         timing["report"] = time.perf_counter() - t
         timing["total"] = time.perf_counter() - t_start
         report.write_json(tmp / "report.json", rep)
@@ -263,7 +267,9 @@ def cloud_views(X, value, label):
                                "axis 3", value, label, equal=True)]
 
 
-def _html(path, rep, rec, ang_in, rep_in, tr, rep_ours, obs, n_in, rep_mean):
+def _html(path, rep, rec, angles, pixels, tr, rep_ours, obs, n_in, rep_mean):
+    """report.html; angles (degrees) and pixels: (the input's errors, ours
+    over the inliers)."""
     c = rep["counts"]
     kept = tr.kept
     summary = [("method", rep["method"]), ("model", rep["options"]["model"]),
@@ -286,9 +292,9 @@ def _html(path, rep, rec, ang_in, rep_in, tr, rep_ours, obs, n_in, rep_mean):
     depth = _mean_depth(np.nan_to_num(tr.points), obs.ptr, tr.inlier, obs.dirs, obs.centres)
     moved = np.linalg.norm(X - obs.xyz[kept], axis=1)
     figs = cloud_views(X, rep_mean[kept], "mean reprojection error (px)") + [
-        report.hist_svg([("input", np.degrees(ang_in)), ("ours (inliers)", np.degrees(tr.errors[tr.inlier]))],
+        report.hist_svg([("input", angles[0]), ("ours (inliers)", angles[1])],
                         "Angular error", "degrees"),
-        report.hist_svg([("input", rep_in), ("ours (inliers)", rep_ours[tr.inlier])],
+        report.hist_svg([("input", pixels[0]), ("ours (inliers)", pixels[1])],
                         "Reprojection error", "pixels"),
         report.scatter_svg(np.degrees(tr.parallax[kept]), rep_mean[kept], "Error against parallax",
                            "parallax of the winning pair (degrees)", "mean reprojection error (px)", logy=True),
