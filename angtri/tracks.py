@@ -510,6 +510,47 @@ def _descend(x, s, e, inlier, dirs, centres, kind, p, scale, iters, size, f=-1.0
 
 
 @njit(**_NJ)
+def _along_ray(x0, x1, x2, j, s, e, inlier, dirs, centres):
+    """First and second derivative of the smoothed l1 sum (without
+    observation j) at X along ray j's direction u: `_derivatives`' gradient
+    and exact Hessian (kind 0, p 1) contracted with u term by term, g.u and
+    u^T H u, in a third of its work (the 1D Newton of `_on_ray`)."""
+    u0, u1, u2 = dirs[j, 0], dirs[j, 1], dirs[j, 2]
+    uu = u0 * u0 + u1 * u1 + u2 * u2
+    f1 = f2 = 0.0
+    for o in range(s, e):
+        if not inlier[o] or o == j:
+            continue
+        d0, d1, d2 = dirs[o, 0], dirs[o, 1], dirs[o, 2]
+        v0, v1, v2 = x0 - centres[o, 0], x1 - centres[o, 1], x2 - centres[o, 2]
+        n2 = v0 * v0 + v1 * v1 + v2 * v2
+        a = d0 * v0 + d1 * v1 + d2 * v2
+        w0 = d1 * v2 - d2 * v1
+        w1 = d2 * v0 - d0 * v2
+        w2 = d0 * v1 - d1 * v0
+        sn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        in2 = 1.0 / n2
+        th = sn * math.sqrt(in2) if a > 0 else math.atan2(sn, a)   # as `_derivatives`
+        irk = 1.0 / math.sqrt(th * th + _KINK * _KINK)
+        r1, r2 = th * irk, _KINK * _KINK * irk * irk * irk
+        vu = v0 * u0 + v1 * u1 + v2 * u2
+        du = d0 * u0 + d1 * u1 + d2 * u2
+        if sn > 0:
+            isn = 1.0 / sn
+            alpha, beta = a * isn * in2, -isn
+            is3 = isn * isn * isn
+            f1 += r1 * (alpha * vu + beta * du)
+            cvv = r2 * alpha * alpha - r1 * a * (is3 * in2 + 2.0 * isn * in2 * in2)
+            cvd = r2 * alpha * beta + r1 * is3
+            cdd = r2 * beta * beta - r1 * a * is3
+            f2 += cvv * vu * vu + 2.0 * cvd * vu * du + cdd * du * du + r1 * alpha * uu
+        else:   # X on ray o: the kink's model, as `_derivatives`
+            m = irk * in2
+            f2 += m * uu - m * in2 * vu * vu
+    return f1, f2
+
+
+@njit(**_NJ)
 def _on_ray(x, j, s, e, inlier, dirs, centres, size):
     """l1 restricted to the ray of observation j (where theta_j = 0), from
     x's projection onto it: 1D Newton on the other observations' sum, x
@@ -526,11 +567,8 @@ def _on_ray(x, j, s, e, inlier, dirs, centres, size):
     f, _ = _criterion(c0 + lam * d0, c1 + lam * d1, c2 + lam * d2, s, e, inlier, dirs, centres,
                       0, 1.0, _KINK, j)
     for _ in range(30):
-        r = _derivatives(c0 + lam * d0, c1 + lam * d1, c2 + lam * d2, s, e, inlier, dirs,
-                         centres, 0, 1.0, _KINK, j, 1)
-        f1 = r[0] * d0 + r[1] * d1 + r[2] * d2
-        f2 = (r[3] * d0 * d0 + r[6] * d1 * d1 + r[8] * d2 * d2
-              + 2.0 * (r[4] * d0 * d1 + r[5] * d0 * d2 + r[7] * d1 * d2))
+        f1, f2 = _along_ray(c0 + lam * d0, c1 + lam * d1, c2 + lam * d2, j, s, e, inlier, dirs,
+                            centres)
         if not f2 > 0:
             r = _derivatives(c0 + lam * d0, c1 + lam * d1, c2 + lam * d2, s, e, inlier, dirs,
                              centres, 0, 1.0, _KINK, j)
@@ -633,7 +671,7 @@ def _leave_ray(x, j, gp, step, f, s, e, inlier, dirs, centres):
 
 
 @njit(**_NJ)
-def _descend_l1(x, s, e, inlier, dirs, centres, size, n_in):
+def _descend_l1(x, s, e, inlier, dirs, centres, size, n_in, f):
     """The sum of angular errors minimised from x, in place. Its minimum is
     either smooth (gradient 0) or on one observation's ray (a kink: with two
     views always, with more about a quarter of the time). Each round looks
@@ -642,8 +680,7 @@ def _descend_l1(x, s, e, inlier, dirs, centres, size, n_in):
     exactly (`_on_ray`); otherwise, if x is on or near the ray (within a
     thousandth of the mean error), it leaves it (`_leave_ray`); then up to
     3 Newton steps on the smooth sum (sqrt(theta^2 + 1e-24) per term), the
-    round's end where they converge."""
-    f, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK)
+    round's end where they converge. f: the smoothed sum at x."""
     tried = -1
     xr = np.empty(3)   # the point on a ray, tried
     for rnd in range(10):
@@ -700,7 +737,7 @@ def _refine_angular(X, ptr, inlier, dirs, centres, norm, eps, out, out_err, out_
             end, _ = _descend(x, s, e, inlier, dirs, centres, 1, 1.0, 1.0, 30, size)
         else:
             start, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK)
-            _descend_l1(x, s, e, inlier, dirs, centres, size, n_in)
+            _descend_l1(x, s, e, inlier, dirs, centres, size, n_in, start)
             end, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, _KINK)
         take = end < start and np.isfinite(x).all()
         for o in range(s, e):
