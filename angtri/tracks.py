@@ -355,6 +355,29 @@ def _sym(cvv, cvd, cdd, ci, v0, v1, v2, d0, d1, d2):
             v1 * p1 + d1 * q1 + ci, v1 * p2 + d1 * q2, v2 * p2 + d2 * q2 + ci)
 
 
+@njit(inline="always", **_NJ)
+def _geometry(x0, x1, x2, o, dirs, centres):
+    """Observation o's ray d, v = X - c, |v|^2, a = d.v and s = |d x v| at X."""
+    d0, d1, d2 = dirs[o, 0], dirs[o, 1], dirs[o, 2]
+    v0, v1, v2 = x0 - centres[o, 0], x1 - centres[o, 1], x2 - centres[o, 2]
+    n2 = v0 * v0 + v1 * v1 + v2 * v2
+    a = d0 * v0 + d1 * v1 + d2 * v2
+    w0 = d1 * v2 - d2 * v1
+    w1 = d2 * v0 - d0 * v2
+    w2 = d0 * v1 - d1 * v0
+    return d0, d1, d2, v0, v1, v2, n2, a, math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+
+
+@njit(inline="always", **_NJ)
+def _smooth_l1(sn, a, in2, scale):
+    """(rho', rho'', 1/rho) of rho = sqrt(theta^2 + scale^2). They only
+    depend on theta where it is near scale (1e-12), and there sin theta =
+    theta to 1e-24: no atan2 in front of the camera."""
+    th = sn * math.sqrt(in2) if a > 0 else math.atan2(sn, a)
+    irk = 1.0 / math.sqrt(th * th + scale * scale)
+    return th * irk, scale * scale * irk * irk * irk, irk
+
+
 @njit(**_NJ)
 def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-1, level=2):
     """Gradient (3), exact Hessian (6: 00 01 02 11 12 22) and its positive
@@ -373,27 +396,15 @@ def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-
     for o in range(s, e):
         if not inlier[o] or o == skip:
             continue
-        d0, d1, d2 = dirs[o, 0], dirs[o, 1], dirs[o, 2]
-        v0, v1, v2 = x0 - centres[o, 0], x1 - centres[o, 1], x2 - centres[o, 2]
-        n2 = v0 * v0 + v1 * v1 + v2 * v2
-        a = d0 * v0 + d1 * v1 + d2 * v2
-        w0 = d1 * v2 - d2 * v1
-        w1 = d2 * v0 - d0 * v2
-        w2 = d0 * v1 - d1 * v0
-        sn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        d0, d1, d2, v0, v1, v2, n2, a, sn = _geometry(x0, x1, x2, o, dirs, centres)
         in2 = 1.0 / n2   # inverses once: divisions are the slow part here
         # rho' (r1), rho'' (r2); the model: m (I - v v^T / n^2) / n^2 + b g g^T
         if kind == 1:
             r1, r2 = 2.0 * sn * a * in2, 2.0 * (a * a - sn * sn) * in2
             m, b = 2.0, 0.0
         elif p == 1.0:
-            # rho' = theta / sqrt(theta^2 + k^2) and rho'' = k^2 / (...)^3 only
-            # depend on theta where it is near k (1e-12), and there sin theta
-            # = theta to 1e-24: no atan2 in front of the camera
-            th = sn * math.sqrt(in2) if a > 0 else math.atan2(sn, a)
-            irk = 1.0 / math.sqrt(th * th + scale * scale)
-            r1, r2 = th * irk, scale * scale * irk * irk * irk
-            m, b = irk, 0.0
+            r1, r2, m = _smooth_l1(sn, a, in2, scale)
+            b = 0.0
         else:
             th = math.atan2(sn, a)
             r1 = p * (th / scale) ** (p - 1.0) / scale
@@ -521,18 +532,9 @@ def _along_ray(x0, x1, x2, j, s, e, inlier, dirs, centres):
     for o in range(s, e):
         if not inlier[o] or o == j:
             continue
-        d0, d1, d2 = dirs[o, 0], dirs[o, 1], dirs[o, 2]
-        v0, v1, v2 = x0 - centres[o, 0], x1 - centres[o, 1], x2 - centres[o, 2]
-        n2 = v0 * v0 + v1 * v1 + v2 * v2
-        a = d0 * v0 + d1 * v1 + d2 * v2
-        w0 = d1 * v2 - d2 * v1
-        w1 = d2 * v0 - d0 * v2
-        w2 = d0 * v1 - d1 * v0
-        sn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        d0, d1, d2, v0, v1, v2, n2, a, sn = _geometry(x0, x1, x2, o, dirs, centres)
         in2 = 1.0 / n2
-        th = sn * math.sqrt(in2) if a > 0 else math.atan2(sn, a)   # as `_derivatives`
-        irk = 1.0 / math.sqrt(th * th + _KINK * _KINK)
-        r1, r2 = th * irk, _KINK * _KINK * irk * irk * irk
+        r1, r2, irk = _smooth_l1(sn, a, in2, _KINK)
         vu = v0 * u0 + v1 * u1 + v2 * u2
         du = d0 * u0 + d1 * u1 + d2 * u2
         if sn > 0:
