@@ -296,7 +296,10 @@ def _refine(X, ptr, inlier, dirs, centres, G, iters, eps, out, out_err, out_take
 # off it), since Newton's method alone creeps near a kink.
 #   linf (quasi-convex) is the limit of (sum theta^p)^(1/p): p rises from 16
 # to 2^22 by factors of 8, each stage warm-started from the last, so max
-# theta is within ln(n) / 2^22 of its minimum (relative) at worst.
+# theta is within ln(n) / 2^22 of its minimum (relative) at worst. A
+# stage's minimiser moves as 1/p: from the third stage on, each starts from
+# the extrapolation of the last two where that is lower, a third fewer
+# Newton steps in all.
 
 _KINK = 1e-12
 _LINF_P = (16.0, 128.0, 1024.0, 8192.0, 65536.0, 524288.0, 4194304.0)
@@ -406,9 +409,9 @@ def _derivatives(x0, x1, x2, s, e, inlier, dirs, centres, kind, p, scale, skip=-
             r1, r2, m = _smooth_l1(sn, a, in2, scale)
             b = 0.0
         else:
-            th = math.atan2(sn, a)
-            r1 = p * (th / scale) ** (p - 1.0) / scale
-            m = p * (th / scale) ** (p - 2.0) / (scale * scale)
+            u = _angle(sn, a) / scale   # as `_criterion`; one power for both
+            m = p * u ** (p - 2.0) / (scale * scale)
+            r1 = m * u * scale
             r2 = (p - 1.0) * m
             b = (p - 2.0) * m
         m *= in2
@@ -730,9 +733,24 @@ def _refine_angular(X, ptr, inlier, dirs, centres, norm, eps, out, out_err, out_
             _, start = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, 1.0)
             if not start > 0:
                 continue
-            for p in P:
+            q0, q1, q2 = x[0], x[1], x[2]   # the last stage's minimiser
+            for i in range(len(P)):
+                p = P[i]
                 _, scale = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, 1.0)
-                _descend(x, s, e, inlier, dirs, centres, 0, p, scale, 12, size)
+                f = -1.0
+                if i >= 2:
+                    # the stages' minimisers move as 1/p: start from the
+                    # extrapolation of the last two where it is lower
+                    r = (1.0 / p - 1.0 / P[i - 1]) / (1.0 / P[i - 1] - 1.0 / P[i - 2])
+                    y0, y1, y2 = x[0] + r * (x[0] - q0), x[1] + r * (x[1] - q1), x[2] + r * (x[2] - q2)
+                    f, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, p, scale)
+                    fy, _ = _criterion(y0, y1, y2, s, e, inlier, dirs, centres, 0, p, scale)
+                    q0, q1, q2 = x[0], x[1], x[2]
+                    if fy < f:
+                        x[0], x[1], x[2], f = y0, y1, y2, fy
+                else:
+                    q0, q1, q2 = x[0], x[1], x[2]
+                _descend(x, s, e, inlier, dirs, centres, 0, p, scale, 12, size, f)
             _, end = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 0, 1.0, 1.0)
         elif norm == 1:
             start, _ = _criterion(x[0], x[1], x[2], s, e, inlier, dirs, centres, 1, 1.0, 1.0)

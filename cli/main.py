@@ -342,6 +342,22 @@ def _own_signals():
     # dumps a stack and can deadlock; ours replaces it after each import.
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
+    sys.unraisablehook = _on_unraisable
+
+
+def _on_unraisable(u):
+    """A signal taken where Python cannot raise (a weakref callback or a
+    __del__: one runs at the end of every import) would be lost behind an
+    "Exception ignored" traceback: a helper thread delivers it again a
+    moment later, once the main thread is back in ordinary code."""
+    if isinstance(u.exc_value, (KeyboardInterrupt, Terminated)) and _RECEIVED:
+        import os
+        import threading
+        again = threading.Timer(0.01, os.kill, (os.getpid(), _RECEIVED[-1]))
+        again.daemon = True
+        again.start()
+        return
+    sys.__unraisablehook__(u)
 
 
 def _quiet_warnings():
@@ -382,6 +398,30 @@ def _numba_without_scipy():
         del sys.modules[name]
 
 
+def _numba_lean_cache_loads():
+    """Before each load from its cache numba refreshes its whole target
+    context: it imports and registers every implementation it has (random
+    generators, polynomials, typed containers, jitclass, ...; 0.3-0.4 s
+    here, a sixth of a small model's run), although a cached kernel is
+    machine code that needs only numba's runtime. The command line loads
+    with the runtime alone. A compile (a cache miss) still refreshes the
+    context first: numba's compiler does so itself. Left as it is where
+    numba's cache has another shape."""
+    from numba.core import caching
+    from numba.core.runtime import rtsys
+    cache = caching.Cache
+    if getattr(cache.load_overload, "angtri_lean", False) or not all(
+            hasattr(cache, a) for a in ("_load_overload", "_guard_against_spurious_io_errors")):
+        return
+
+    def load_overload(self, sig, target_context):
+        rtsys.initialize(target_context)
+        with self._guard_against_spurious_io_errors():
+            return self._load_overload(sig, target_context)
+    load_overload.angtri_lean = True
+    cache.load_overload = load_overload
+
+
 COMMANDS = {"retriangulate": "cmd_retriangulate", "pair": "cmd_pair",
             "evaluate": "cmd_evaluate", "triangulate": "cmd_triangulate"}
 
@@ -395,6 +435,7 @@ def main(argv=None):
         import pycolmap  # noqa: F401  (angtri loaded zlib first; see angtri/__init__)
         _own_signals()
         _numba_without_scipy()
+        _numba_lean_cache_loads()
         _compile_notice(args)
         globals()[COMMANDS[args.command]](args)
     except KeyboardInterrupt:

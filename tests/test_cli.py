@@ -156,6 +156,41 @@ def test_bad_input_fails_cleanly(tmp_path):
         assert not out.exists(), name
 
 
+def test_cached_kernels_load_without_numbas_registry_refresh(tmp_path):
+    """The command line loads cached kernels with numba's runtime alone, not
+    after a refresh of numba's whole target context (which imports its
+    polynomial, random-generator and typed-container implementations):
+    the run is correct without them, and numba still compiles a new
+    function afterwards, since its compiler refreshes the context itself."""
+    args = [sys.executable, "-X", "importtime", "-m", "angtri", "retriangulate",
+            FIXTURES / "pinhole_model", "-q", "--overwrite"]
+    for name in ("warm", "o"):   # the first run fills numba's cache if it was empty
+        p = subprocess.run(args + ["-o", tmp_path / name], capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr[-2000:]
+    imported = {ln.split("|")[-1].strip() for ln in p.stderr.splitlines() if ln.startswith("import time:")}
+    assert "numba.core.dispatcher" in imported
+    assert not {"numba.np.polynomial.polynomial_core", "numba.cpython.listobj"} & imported
+    for name in ("points.ply", "sparse/points3D.bin", "report.json"):
+        assert (tmp_path / "warm" / name).read_bytes() == (tmp_path / "o" / name).read_bytes() \
+            or name == "report.json", name
+    code = ("import numpy as np, angtri\n"
+            "from angtri.cli.main import _numba_lean_cache_loads as f\n"
+            "f(); f()\n"
+            "from numba.core import caching\n"
+            "assert caching.Cache.load_overload.angtri_lean\n"
+            "r = np.random.default_rng(0).normal(size=(50, 3)); r[:, 2] += 5\n"
+            "t = np.array([1.0, 0, 0])\n"
+            "x = angtri.triangulate(r, r + t, np.eye(3), t).points\n"   # a cached kernel, loaded lean
+            "assert np.allclose(x, r + t, atol=1e-9)\n"
+            "from numba import njit\n"
+            "from numba.typed import List\n"
+            "g = njit(lambda n: sum(List([np.polynomial.polynomial.polyval(2.0, np.ones(3)) * i "
+            "for i in range(n)])))\n"
+            "print(g(4))\n")
+    q = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert q.returncode == 0 and q.stdout.strip() == "42.0", q.stderr[-2000:]
+
+
 def test_start_up_skips_scipy_and_leaves_it_importable(tmp_path):
     """numba's first load imports scipy.linalg (a third of its start-up)
     only to probe for BLAS, which no angtri kernel calls: the command line

@@ -190,6 +190,31 @@ def test_signal_during_start_up(tmp_path, entry):
         assert not (tmp_path / "o").exists() or proc.returncode == 0
 
 
+def test_signal_where_python_cannot_raise_is_delivered_again():
+    """A SIGINT taken inside a weakref callback (one ends every import) is
+    an exception Python cannot raise there: the command line delivers it
+    again once out of it, an interruption, not an "Exception ignored"
+    traceback and a run that goes on."""
+    code = ("import os, signal, time, weakref\n"
+            "import angtri.cli.main as m\n"
+            "m._own_signals()\n"
+            "class A: pass\n"
+            "a = A()\n"
+            "def cb(_):\n"
+            "    os.kill(os.getpid(), signal.SIGINT)\n"
+            "    for _ in range(3): pass\n"
+            "r = weakref.ref(a, cb)\n"
+            "try:\n"
+            "    del a\n"
+            "    time.sleep(5)\n"
+            "    print('went on')\n"
+            "except KeyboardInterrupt:\n"
+            "    print('interrupted', m._RECEIVED)\n")
+    p = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.stdout.strip() == f"interrupted [{int(signal.SIGINT)}, {int(signal.SIGINT)}]", p.stdout
+    assert "Exception ignored" not in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
 def _wall(cmd):
     t = time.perf_counter()
     subprocess.run(cmd, capture_output=True, timeout=60)
