@@ -170,9 +170,8 @@ def test_cached_kernels_load_without_numbas_registry_refresh(tmp_path):
     imported = {ln.split("|")[-1].strip() for ln in p.stderr.splitlines() if ln.startswith("import time:")}
     assert "numba.core.dispatcher" in imported
     assert not {"numba.np.polynomial.polynomial_core", "numba.cpython.listobj"} & imported
-    for name in ("points.ply", "sparse/points3D.bin", "report.json"):
-        assert (tmp_path / "warm" / name).read_bytes() == (tmp_path / "o" / name).read_bytes() \
-            or name == "report.json", name
+    for name in ("points.ply", "sparse/points3D.bin"):   # report.json holds the timings
+        assert (tmp_path / "warm" / name).read_bytes() == (tmp_path / "o" / name).read_bytes(), name
     code = ("import numpy as np, angtri\n"
             "from angtri.cli.main import _numba_lean_cache_loads as f\n"
             "f(); f()\n"
