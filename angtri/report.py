@@ -76,7 +76,31 @@ def stats(values, scale=1.0):
         return {"mean": None, "median": None, "p90": None, "max": None, "n": 0}
     h = 0.9 * (n - 1)
     lo = int(np.floor(h))
-    ranks = sorted({(n - 1) // 2, n // 2, lo, min(n - 1, lo + 1)})
+    value = _ranked(v, counts, {(n - 1) // 2, n // 2, lo, min(n - 1, lo + 1)})
+    p90 = value[lo] + (h - lo) * (value[min(n - 1, lo + 1)] - value[lo])
+    return {"mean": total / n * scale, "median": 0.5 * (value[(n - 1) // 2] + value[n // 2]) * scale,
+            "p90": float(p90) * scale, "max": vmax * scale, "n": int(n)}
+
+
+def quantile(values, q):
+    """The q-quantile (0 <= q <= 1) of the finite values, linear
+    interpolation as numpy's (to rounding), selected as in `stats`; None
+    when there are none."""
+    v = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)
+    counts = np.zeros(_BINS, np.int64)
+    n, _, _ = _summary(v, counts)
+    if n == 0:
+        return None
+    h = q * (n - 1)
+    lo = min(int(np.floor(h)), n - 1)
+    value = _ranked(v, counts, {lo, min(n - 1, lo + 1)})
+    return float(value[lo] + (h - lo) * (value[min(n - 1, lo + 1)] - value[lo]))
+
+
+def _ranked(v, counts, ranks):
+    """{rank: value} of the finite values of v in ascending order, for the
+    0-based `ranks`, given their leading-bit histogram `counts`."""
+    ranks = sorted(ranks)
     cum = np.cumsum(counts)
     bins = np.unique(np.searchsorted(cum, ranks, side="right"))   # the bin of each rank
     slot = np.full(_BINS, -1, np.int64)
@@ -90,9 +114,7 @@ def stats(values, scale=1.0):
         local = [r - before for r in ranks if before <= r < before + len(part)]
         part.partition(local)
         value.update({r + before: float(part[r]) for r in local})
-    p90 = value[lo] + (h - lo) * (value[min(n - 1, lo + 1)] - value[lo])
-    return {"mean": total / n * scale, "median": 0.5 * (value[(n - 1) // 2] + value[n // 2]) * scale,
-            "p90": float(p90) * scale, "max": vmax * scale, "n": int(n)}
+    return value
 
 
 def run_info(options):
@@ -221,20 +243,18 @@ def hist_svg(series, title, xlabel, integer=False, clip_percentile=99.5):
     vmin = min(lo for n, lo, _ in ranges if n)
     vmax = max(hi for n, _, hi in ranges if n)
     step = -(-sum(len(v) for _, v in arrays) // 1_000_000)
-    sample = np.concatenate([v[::step] for _, v in arrays])
-    sample = sample[np.isfinite(sample)]
-    if not sample.size:
-        sample = np.array([vmax])
+    clip = quantile(np.concatenate([v[::step] for _, v in arrays]), clip_percentile / 100)
+    clip = vmax if clip is None else clip   # no finite value in the subsample
     note = None
     if integer:
         lo, hi = int(vmin), int(vmax)
         if hi - lo > 80:
-            hi = int(np.percentile(sample, clip_percentile))
+            hi = int(clip)
             note = f"values above {hi} counted at {hi} ({clip_percentile}th percentile)"
         edges = np.arange(lo - 0.5, hi + 1.5)
     else:
         lo = min(0.0, vmin)
-        hi = float(np.percentile(sample, clip_percentile))
+        hi = clip
         if hi < vmax:
             note = f"values above {hi:.3g} counted in the last bin ({clip_percentile}th percentile)"
         if not hi > lo:
@@ -297,7 +317,7 @@ def _colour(v, lo, hi):
     r = (40 + 215 * s).astype(int)
     g = (90 + 120 * (1 - np.abs(2 * s - 1))).astype(int)
     b = (230 - 200 * s).astype(int)
-    return [f"#{a:02x}{c:02x}{d:02x}" for a, c, d in zip(r, g, b)]
+    return [f"#{a:02x}{c:02x}{d:02x}" for a, c, d in zip(r.tolist(), g.tolist(), b.tolist())]
 
 
 def scatter_svg(x, y, title, xlabel, ylabel, colour=None, colour_label=None, max_points=3000,
@@ -306,7 +326,9 @@ def scatter_svg(x, y, title, xlabel, ylabel, colour=None, colour_label=None, max
     plot), optionally coloured by `colour` (clipped at its 2nd/98th
     percentiles). `equal`: one scale on both axes (map views)."""
     x, y = np.asarray(x, float), np.asarray(y, float)
-    ok = np.isfinite(x) & np.isfinite(y) & (~logy | (y > 0))
+    ok = np.isfinite(x) & np.isfinite(y)
+    if logy:
+        ok &= y > 0
     c = None if colour is None else np.asarray(colour, float)
     if c is not None:
         ok &= np.isfinite(c)
@@ -332,9 +354,10 @@ def scatter_svg(x, y, title, xlabel, ylabel, colour=None, colour_label=None, max
         cols = _colour(c[idx], lo, hi)
         notes.append(f"colour: {colour_label} {lo:.3g} (blue) to {hi:.3g} (red)")
 
-    def body(X, Y):
-        return [f'<circle cx="{X(a):.1f}" cy="{Y(b):.1f}" r="1.6" fill="{k}"/>'
-                for a, b, k in zip(x, y, cols) if xl[0] <= a <= xl[1] and yl[0] <= b <= yl[1]]
+    def body(X, Y):   # positions as whole arrays, formatted from Python floats
+        k = np.flatnonzero((xl[0] <= x) & (x <= xl[1]) & (yl[0] <= y) & (y <= yl[1]))
+        return [f'<circle cx="{a:.1f}" cy="{b:.1f}" r="1.6" fill="{c}"/>'
+                for a, b, c in zip(X(x[k]).tolist(), Y(y[k]).tolist(), [cols[i] for i in k.tolist()])]
     return _frame(title, xlabel, ("log10 " if logy else "") + ylabel, xl, yl, body, "; ".join(notes))
 
 

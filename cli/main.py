@@ -386,16 +386,20 @@ def _numba_without_scipy():
     """numba's first compile or cache load imports scipy.linalg (0.3-0.5 s
     here, a third of its start-up) only to learn whether np.dot in jitted code
     may call BLAS. No kernel of angtri's does, so the command line tells
-    numba there is none; the library, imported by a user, leaves numba as it
-    is."""
+    numba there is none; and numba's import, which imports scipy only to
+    check its version (0.03 s), finds none either. The library, imported by
+    a user, leaves numba as it is; scipy imports as usual afterwards."""
     name = "scipy.linalg.cython_blas"
     if name in sys.modules or "numba.np.arraymath" in sys.modules:
         return
-    sys.modules[name] = None   # a failed import, for this one look-up
+    blocked = [m for m in (name, "scipy") if m not in sys.modules]
+    for m in blocked:
+        sys.modules[m] = None   # a failed import, for these look-ups
     try:
         import numba.np.arraymath  # noqa: F401
     finally:
-        del sys.modules[name]
+        for m in blocked:
+            del sys.modules[m]
 
 
 def _numba_lean_cache_loads():
@@ -422,6 +426,115 @@ def _numba_lean_cache_loads():
     cache.load_overload = load_overload
 
 
+def _elf_symbols(obj):
+    """Names of the symbols an ELF64 little-endian object defines (files and
+    sections left out), or None for any other object format."""
+    import numpy as np
+    if len(obj) < 64 or obj[:6] != b"\x7fELF\x02\x01":
+        return None
+    shoff, shnum = int.from_bytes(obj[0x28:0x30], "little"), int.from_bytes(obj[0x3C:0x3E], "little")
+    sections = np.frombuffer(obj, np.dtype([
+        ("name", "<u4"), ("type", "<u4"), ("flags", "<u8"), ("addr", "<u8"), ("offset", "<u8"),
+        ("size", "<u8"), ("link", "<u4"), ("info", "<u4"), ("align", "<u8"), ("entsize", "<u8")]),
+        shnum, shoff)
+    symbol = np.dtype([("name", "<u4"), ("info", "u1"), ("other", "u1"), ("shndx", "<u2"),
+                       ("value", "<u8"), ("size", "<u8")])
+    names = set()
+    for table in sections[sections["type"] == 2]:   # SHT_SYMTAB
+        strings = sections[table["link"]]
+        text = obj[int(strings["offset"]):int(strings["offset"] + strings["size"])]
+        sym = np.frombuffer(obj, symbol, int(table["size"]) // symbol.itemsize, int(table["offset"]))
+        kind = sym["info"] & 0xF
+        for k in sym["name"][(sym["shndx"] != 0) & (kind != 3) & (kind != 4)].tolist():
+            names.add(text[k:text.index(b"\0", k)].decode())
+    return names
+
+
+def _numba_lean_unserialize():
+    """Loading a cached kernel, numba parses the LLVM bitcode kept beside
+    its machine code (half of the load's time: 0.11 s of 0.22 s for Lund
+    door's 21 kernels) for two uses: the names of the symbols it defines,
+    and linking it into a later compile that calls it. The command line
+    takes the names from the machine code's own symbol table (the same set:
+    see the tests) and parses the bitcode only when a compile links it.
+    Left as it is for another object format or another numba."""
+    from llvmlite import binding as ll
+    from numba.core import codegen
+    lib = getattr(codegen, "CPUCodeLibrary", None)
+    needed = ("_unserialize", "_get_module_for_linking", "_set_compiled_object",
+              "enable_object_caching", "_finalize_final_module")
+    if lib is None or not all(hasattr(lib, a) for a in needed) or getattr(
+            lib._unserialize, "angtri_lean", False):
+        return
+    unserialize, linking = lib._unserialize.__func__, lib._get_module_for_linking
+
+    def _unserialize(cls, cg, state):
+        name, kind, data = state
+        names = _elf_symbols(data[0]) if kind == "object" else None
+        if names is None or not hasattr(cg._engine, "_defined_symbols"):
+            return unserialize(cls, cg, state)
+        self = cg.create_library(name)
+        self.enable_object_caching()
+        self._set_compiled_object(data[0])
+        self._angtri_bitcode = data[1]
+        self._finalize_final_module()
+        cg._engine._defined_symbols |= names
+        return self
+
+    def _get_module_for_linking(self):
+        bitcode = self.__dict__.pop("_angtri_bitcode", None)
+        if bitcode is not None and self._shared_module is None:
+            self._shared_module = ll.parse_bitcode(bitcode)
+        return linking(self)
+    _unserialize.angtri_lean = True
+    lib._unserialize = classmethod(_unserialize)
+    lib._get_module_for_linking = _get_module_for_linking
+
+
+def _numba_without_lock_events():
+    """numba times every call into LLVM (two Python callbacks per call, for
+    the "numba:llvm_lock" event a compile's metadata reports); loading its
+    cached kernels makes thousands of such calls: 0.05-0.06 s of a small
+    model's run here. The command line reads no compile metadata, so it
+    unregisters numba's two callbacks (through llvmlite's own API). Left as
+    it is where llvmlite keeps its callbacks elsewhere."""
+    from llvmlite.binding import ffi
+    callbacks = getattr(getattr(getattr(ffi, "lib", None), "_lock", None), "_cblist", None)
+    for acquire, release in list(callbacks or ()):
+        if getattr(acquire, "__module__", "") == "numba.core.base":
+            ffi.unregister_lock_callback(acquire, release)
+
+
+def _map_pycolmap():
+    """Map pycolmap's library into memory (dlopen, its relocations and static
+    initialisers: 0.1 s) in a thread while numba imports, which leaves the
+    GIL free for it; `import pycolmap` then finds it mapped. Returns the
+    thread, or None where pycolmap is imported already or its library is not
+    where a wheel puts it."""
+    import ctypes
+    import importlib.machinery
+    import importlib.util
+    import os
+    import threading
+    if "pycolmap" in sys.modules:
+        return None
+    spec = importlib.util.find_spec("pycolmap")
+    dirs = list(spec.submodule_search_locations or ()) if spec else []
+    paths = [os.path.join(d, "_core" + x) for d in dirs for x in importlib.machinery.EXTENSION_SUFFIXES]
+    path = next((p for p in paths if os.path.isfile(p)), None)
+    if path is None:
+        return None
+
+    def load():
+        try:
+            ctypes.CDLL(path, mode=sys.getdlopenflags())
+        except OSError:   # `import pycolmap` will say what is wrong
+            pass
+    thread = threading.Thread(target=load, name="angtri-map-pycolmap", daemon=True)
+    thread.start()
+    return thread
+
+
 COMMANDS = {"retriangulate": "cmd_retriangulate", "pair": "cmd_pair",
             "evaluate": "cmd_evaluate", "triangulate": "cmd_triangulate"}
 
@@ -432,10 +545,15 @@ def main(argv=None):
         _own_signals()
         args = build_parser().parse_args(argv)
         _quiet_warnings()
-        import pycolmap  # noqa: F401  (angtri loaded zlib first; see angtri/__init__)
-        _own_signals()
+        mapping = _map_pycolmap()
         _numba_without_scipy()
         _numba_lean_cache_loads()
+        _numba_lean_unserialize()
+        _numba_without_lock_events()
+        if mapping is not None:
+            mapping.join()
+        import pycolmap  # noqa: F401  (angtri loaded zlib first; see angtri/__init__)
+        _own_signals()
         _compile_notice(args)
         globals()[COMMANDS[args.command]](args)
     except KeyboardInterrupt:

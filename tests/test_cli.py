@@ -159,9 +159,11 @@ def test_bad_input_fails_cleanly(tmp_path):
 def test_cached_kernels_load_without_numbas_registry_refresh(tmp_path):
     """The command line loads cached kernels with numba's runtime alone, not
     after a refresh of numba's whole target context (which imports its
-    polynomial, random-generator and typed-container implementations):
-    the run is correct without them, and numba still compiles a new
-    function afterwards, since its compiler refreshes the context itself."""
+    polynomial, random-generator and typed-container implementations), and
+    without parsing their LLVM bitcode: the run is correct without them; a
+    kernel's defined symbols, read from its machine code, are exactly those
+    of its bitcode; a new function that calls a cached one compiles (its
+    bitcode parsed then), and so does one using numba's containers."""
     args = [sys.executable, "-X", "importtime", "-m", "angtri", "retriangulate",
             FIXTURES / "pinhole_model", "-q", "--overwrite"]
     for name in ("warm", "o"):   # the first run fills numba's cache if it was empty
@@ -173,21 +175,61 @@ def test_cached_kernels_load_without_numbas_registry_refresh(tmp_path):
     for name in ("points.ply", "sparse/points3D.bin"):   # report.json holds the timings
         assert (tmp_path / "warm" / name).read_bytes() == (tmp_path / "o" / name).read_bytes(), name
     code = ("import numpy as np, angtri\n"
-            "from angtri.cli.main import _numba_lean_cache_loads as f\n"
-            "f(); f()\n"
-            "from numba.core import caching\n"
+            "import angtri.cli.main as m\n"
+            "read = []\n"   # the symbol sets taken from machine code, as loaded
+            "elf = m._elf_symbols\n"
+            "m._elf_symbols = lambda obj: read.append(elf(obj)) or read[-1]\n"
+            "m._numba_lean_cache_loads(); m._numba_lean_cache_loads()\n"
+            "m._numba_lean_unserialize(); m._numba_lean_unserialize()\n"
+            "from numba.core import caching, codegen\n"
             "assert caching.Cache.load_overload.angtri_lean\n"
+            "assert codegen.CPUCodeLibrary._unserialize.angtri_lean\n"
             "r = np.random.default_rng(0).normal(size=(50, 3)); r[:, 2] += 5\n"
             "t = np.array([1.0, 0, 0])\n"
             "x = angtri.triangulate(r, r + t, np.eye(3), t).points\n"   # a cached kernel, loaded lean
             "assert np.allclose(x, r + t, atol=1e-9)\n"
             "from numba import njit\n"
             "from numba.typed import List\n"
+            "from angtri.report import _finite_range\n"
+            "v = np.array([3.0, np.nan, -1.0])\n"
+            "assert _finite_range(v) == (2, -1.0, 3.0)\n"   # loaded lean: no bitcode parsed
+            "loaded = read[-1]\n"
+            "lib = _finite_range.overloads[_finite_range.signatures[0]].library\n"
+            "assert '_angtri_bitcode' in vars(lib)\n"
+            "h = njit(lambda v: _finite_range(v)[0] * 10)\n"   # a compile that links it
+            "assert h(v) == 20 and '_angtri_bitcode' not in vars(lib)\n"
+            "mod = lib._get_module_for_linking()\n"
+            "defined = {g.name for g in [*mod.functions, *mod.global_variables] if not g.is_declaration}\n"
+            "assert defined == loaded, (defined ^ loaded)\n"
             "g = njit(lambda n: sum(List([np.polynomial.polynomial.polyval(2.0, np.ones(3)) * i "
             "for i in range(n)])))\n"
             "print(g(4))\n")
     q = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert q.returncode == 0 and q.stdout.strip() == "42.0", q.stderr[-2000:]
+
+
+def test_start_up_maps_pycolmap_beside_numba_and_drops_llvm_lock_timing():
+    """The command line maps pycolmap's library in a thread while numba
+    imports (the very file `import pycolmap` then uses), and unregisters
+    numba's timing callbacks on LLVM's lock, twice harmlessly; numba still
+    compiles and runs a new function after that."""
+    code = ("import os, sys\n"
+            "from angtri.cli import main as m\n"
+            "t = m._map_pycolmap()\n"
+            "t.join()\n"
+            "assert 'pycolmap' not in sys.modules\n"
+            "maps = {ln.split()[-1] for ln in open('/proc/self/maps') if '_core' in ln}\n"
+            "import pycolmap._core as c\n"
+            "assert os.path.realpath(c.__file__) in maps, (c.__file__, maps)\n"
+            "from llvmlite.binding import ffi\n"
+            "ours = lambda: [a for a, _ in ffi.lib._lock._cblist if a.__module__ == 'numba.core.base']\n"
+            "import numba\n"
+            "assert ours()\n"
+            "m._numba_without_lock_events(); m._numba_without_lock_events()\n"
+            "assert not ours()\n"
+            "print(numba.njit(lambda x: x + 1)(41))\n")
+    q = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert q.returncode == 0 and q.stdout.strip() == "42", q.stderr[-2000:]
 
 
 def test_start_up_skips_scipy_and_leaves_it_importable(tmp_path):
@@ -200,9 +242,11 @@ def test_start_up_skips_scipy_and_leaves_it_importable(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     imported = {ln.split("|")[-1].strip() for ln in p.stderr.splitlines() if ln.startswith("import time:")}
     assert "numba.np.arraymath" in imported and "pycolmap" in imported
-    assert "scipy.linalg" not in imported
+    # (a blocked import still gets its line, 0.01 ms: scipy's own modules do not)
+    assert not {"scipy.version", "scipy._lib", "scipy.linalg"} & imported
     assert (tmp_path / "o" / "sparse" / "points3D.bin").is_file()
     code = ("from angtri.cli.main import _numba_without_scipy as f; f(); "
+            "import sys; assert 'scipy' not in sys.modules; "
             "import numba.np.arraymath as m, scipy.linalg.cython_blas; print(m._HAVE_BLAS)")
     q = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert q.returncode == 0 and q.stdout.strip() == "False", q.stderr[-2000:]

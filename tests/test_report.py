@@ -24,11 +24,14 @@ def test_stats_equal_numpy(case):
     assert s["median"] == 2.0 * np.median(f) and s["p90"] == 2.0 * np.percentile(f, 90)
     assert s["max"] == 2.0 * f.max()
     assert s["mean"] == pytest.approx(2.0 * f.mean(), rel=1e-12)
+    for q in (0.0, 0.005, 0.5, 0.995, 1.0):   # the histograms' clipping bound
+        assert report.quantile(v, q) == pytest.approx(np.quantile(f, q), rel=1e-14, abs=1e-300)
 
 
 def test_stats_of_nothing():
     assert report.stats(np.array([np.nan, np.inf]))["n"] == 0
     assert report.stats([])["median"] is None
+    assert report.quantile(np.array([np.nan]), 0.5) is None
 
 
 def test_per_image_rows_against_a_loop():
@@ -49,3 +52,33 @@ def test_per_image_rows_against_a_loop():
         assert a == f"{np.degrees(ang[r & inlier].mean()):.4f}"
     means = [float(e) for *_, e, _ in rows]
     assert means == sorted(means, reverse=True)
+
+
+def test_scatter_draws_the_points_it_is_given():
+    """Each circle of a log-scale scatter maps back (through the plot's own
+    tick positions) to one of the finite, positive data points, in their
+    colour order; points with y <= 0 or NaN are left out and counted so."""
+    import re
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(size=400), np.exp(rng.normal(size=400))
+    y[::4] = 0.0
+    y[1::10] = np.nan
+    svg = report.scatter_svg(x, y, "t", "x", "y", colour=x, colour_label="x", logy=True)
+    good = np.isfinite(y) & (y > 0)
+    circles = np.array(re.findall(r'<circle cx="([-\d.]+)" cy="([-\d.]+)"', svg), float)
+    ticks = lambda axis: np.array(re.findall(  # noqa: E731
+        r'<line x1="([-\d.]+)" y1="([-\d.]+)" x2="[-\d.]+" y2="[-\d.]+" stroke="#666"/><text[^>]*>([^<]+)</text>', svg),
+        float)
+    t = ticks(None)
+    xt = t[t[:, 1] == t[0, 1]]                      # x ticks share their y1
+    yt = t[t[:, 0] == report._L - 4]                # y ticks start at the left margin
+    fx = np.polyfit(xt[:, 0], xt[:, 2], 1)          # pixel -> data, from the ticks
+    fy = np.polyfit(yt[:, 1], yt[:, 2], 1)
+    px, py = np.polyval(fx, circles[:, 0]), 10 ** np.polyval(fy, circles[:, 1])
+    assert len(circles) > 0.9 * good.sum()
+    d = np.abs(px[:, None] - x[None, good]) + np.abs(np.log10(py)[:, None] - np.log10(y[None, good]))
+    assert d.min(1).max() < 0.05                    # every circle is one of the good points
+    assert len(set(d.argmin(1))) == len(circles)    # and each at most once
+    assert f"of {good.sum()} points" not in svg     # all of them fit under the subsample cap
+    few = report.scatter_svg(x, y, "t", "x", "y", logy=True, max_points=50)
+    assert f"50 of {good.sum()} points shown" in few and few.count("<circle") <= 50
