@@ -444,7 +444,7 @@ def _elf_symbols(obj):
         strings = sections[table["link"]]
         text = obj[int(strings["offset"]):int(strings["offset"] + strings["size"])]
         sym = np.frombuffer(obj, symbol, int(table["size"]) // symbol.itemsize, int(table["offset"]))
-        kind = sym["info"] & 0xF
+        kind = sym["info"] & 0xF   # defined (shndx not SHN_UNDEF), not STT_SECTION or STT_FILE
         for k in sym["name"][(sym["shndx"] != 0) & (kind != 3) & (kind != 4)].tolist():
             names.add(text[k:text.index(b"\0", k)].decode())
     return names
@@ -470,7 +470,10 @@ def _numba_lean_unserialize():
 
     def _unserialize(cls, cg, state):
         name, kind, data = state
-        names = _elf_symbols(data[0]) if kind == "object" else None
+        try:
+            names = _elf_symbols(data[0]) if kind == "object" else None
+        except (ValueError, IndexError, UnicodeDecodeError):   # a damaged entry: numba's own path
+            names = None
         if names is None or not hasattr(cg._engine, "_defined_symbols"):
             return unserialize(cls, cg, state)
         self = cg.create_library(name)

@@ -208,6 +208,20 @@ def test_cached_kernels_load_without_numbas_registry_refresh(tmp_path):
     assert q.returncode == 0 and q.stdout.strip() == "42.0", q.stderr[-2000:]
 
 
+def test_elf_symbols_of_other_or_damaged_objects():
+    """Not ELF64 little-endian: None (numba's own load then); a header that
+    points past the object: one of the errors the lean load falls back on."""
+    from angtri.cli.main import _elf_symbols
+    assert _elf_symbols(b"MZ" + bytes(100)) is None
+    assert _elf_symbols(b"\x7fELF\x01\x01" + bytes(100)) is None      # 32-bit
+    assert _elf_symbols(b"\x7fELF\x02\x01" + bytes(58)) == set()      # no sections
+    bad = bytearray(b"\x7fELF\x02\x01" + bytes(58))
+    bad[0x28:0x30] = (10 ** 6).to_bytes(8, "little")                 # section headers past the end
+    bad[0x3C:0x3E] = (5).to_bytes(2, "little")
+    with pytest.raises(ValueError):
+        _elf_symbols(bytes(bad))
+
+
 def test_start_up_maps_pycolmap_beside_numba_and_drops_llvm_lock_timing():
     """The command line maps pycolmap's library in a thread while numba
     imports (the very file `import pycolmap` then uses), and unregisters
