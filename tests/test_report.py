@@ -56,8 +56,8 @@ def test_per_image_rows_against_a_loop():
 
 def test_scatter_draws_the_points_it_is_given():
     """Each circle of a log-scale scatter maps back (through the plot's own
-    tick positions) to one of the finite, positive data points, in their
-    colour order; points with y <= 0 or NaN are left out and counted so."""
+    tick positions) to one of the finite, positive data points, each at most
+    once; points with y <= 0 or NaN are left out and counted so."""
     import re
     rng = np.random.default_rng(3)
     x, y = rng.normal(size=400), np.exp(rng.normal(size=400))
@@ -66,10 +66,9 @@ def test_scatter_draws_the_points_it_is_given():
     svg = report.scatter_svg(x, y, "t", "x", "y", colour=x, colour_label="x", logy=True)
     good = np.isfinite(y) & (y > 0)
     circles = np.array(re.findall(r'<circle cx="([-\d.]+)" cy="([-\d.]+)"', svg), float)
-    ticks = lambda axis: np.array(re.findall(  # noqa: E731
+    t = np.array(re.findall(   # every tick: its line's start and its label
         r'<line x1="([-\d.]+)" y1="([-\d.]+)" x2="[-\d.]+" y2="[-\d.]+" stroke="#666"/><text[^>]*>([^<]+)</text>', svg),
         float)
-    t = ticks(None)
     xt = t[t[:, 1] == t[0, 1]]                      # x ticks share their y1
     yt = t[t[:, 0] == report._L - 4]                # y ticks start at the left margin
     fx = np.polyfit(xt[:, 0], xt[:, 2], 1)          # pixel -> data, from the ticks
