@@ -52,20 +52,87 @@ def _fisheye_project(params, xc):
     return uv
 
 
+# The perspective models in closed form: projection of all five and
+# unprojection of the two pinholes, here as parallel loops (pycolmap runs
+# them on one thread: 0.35-0.5 s per 10 M points, most of the error stage of a
+# big model). COLMAP's formulas; pycolmap is the reference in the tests, and
+# every other model (and the distorted models' iterative unprojection) goes
+# through pycolmap. Parameters as (fx, fy, cx, cy, k1, k2, p1, p2).
+_DBL_EPSILON = float(np.finfo(np.float64).eps)
+
+
+def _closed_form(cam):
+    """(distorted, the 8 parameters) of a closed-form model, else None."""
+    name, p = cam.model_name, [float(v) for v in cam.params]
+    if name == "SIMPLE_PINHOLE":
+        return False, np.array([p[0], p[0], p[1], p[2], 0, 0, 0, 0], np.float64)
+    if name == "PINHOLE":
+        return False, np.array(p + [0, 0, 0, 0], np.float64)
+    if name in ("SIMPLE_RADIAL", "RADIAL"):
+        k = p[3:] + [0.0] * (5 - len(p))
+        return True, np.array([p[0], p[0], p[1], p[2], k[0], k[1], 0, 0], np.float64)
+    if name == "OPENCV":
+        return True, np.array(p, np.float64)
+    return None
+
+
+@njit(inline="always", cache=True, error_model="numpy")
+def _closed_pixel(distorted, p, x, y, z, check):
+    """COLMAP's ImgFromCam: NaN where |z| is below machine epsilon, or z is
+    when `check` (its cheirality test)."""
+    if abs(z) < _DBL_EPSILON or (check and z < _DBL_EPSILON):
+        return np.nan, np.nan
+    u, v = x / z, y / z
+    if distorted:
+        k1, k2, p1, p2 = p[4], p[5], p[6], p[7]
+        u2, uv, v2 = u * u, u * v, v * v
+        r2 = u2 + v2
+        radial = k1 * r2 + k2 * r2 * r2
+        u, v = (u + (u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2)),
+                v + (v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2)))
+    return p[0] * u + p[2], p[1] * v + p[3]
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _project_closed(distorted, p, xc, check, out):
+    for m in prange(len(xc)):
+        out[m, 0], out[m, 1] = _closed_pixel(distorted, p, xc[m, 0], xc[m, 1], xc[m, 2], check)
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _pinhole_rays(p, xy, out):
+    """COLMAP's CamFromImg of a pinhole, normalised."""
+    fx, fy, cx, cy = p[0], p[1], p[2], p[3]
+    for m in prange(len(xy)):
+        u, v = (xy[m, 0] - cx) / fx, (xy[m, 1] - cy) / fy
+        n = math.sqrt(u * u + v * v + 1.0)
+        out[m, 0], out[m, 1], out[m, 2] = u / n, v / n, 1.0 / n
+
+
 def cam_rays(cam, xy):
     """(N, 3) unit rays in the camera frame of pixels xy (N, 2)."""
-    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    xy = np.ascontiguousarray(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
     if cam.model_name == _OPENCV_FISHEYE:
         return _fisheye_rays(np.asarray(cam.params), xy)
+    closed = _closed_form(cam)
+    if closed is not None and not closed[0]:
+        out = np.empty((len(xy), 3))
+        _pinhole_rays(closed[1], xy, out)
+        return out
     return np.asarray(cam.cam_ray_from_img(xy)).reshape(-1, 3)
 
 
 def project(cam, xc, check_cheirality=True):
     """(N, 2) pixels of camera-frame points xc (N, 3); NaN where they do not
     project (behind a perspective camera when check_cheirality)."""
-    xc = np.asarray(xc, dtype=np.float64).reshape(-1, 3)
+    xc = np.ascontiguousarray(np.asarray(xc, dtype=np.float64).reshape(-1, 3))
     if cam.model_name == _OPENCV_FISHEYE:
         return _fisheye_project(np.asarray(cam.params), xc)
+    closed = _closed_form(cam)
+    if closed is not None:
+        out = np.empty((len(xc), 2))
+        _project_closed(closed[0], closed[1], xc, bool(check_cheirality), out)
+        return out
     return np.asarray(cam.img_from_cam(xc, check_cheirality=check_cheirality)).reshape(-1, 2)
 
 
@@ -187,6 +254,9 @@ def reprojection_errors(rec, obs: Observations, points, track_of=None):
     cameras = getattr(rec, "cameras", rec)
     X = np.ascontiguousarray(points, dtype=np.float64)
     if track_of is None:
+        err = _closed_form_errors(cameras, obs, X)
+        if err is not None:
+            return err
         xc = _to_cam_tracks(obs.image_R, obs.image_t, obs.image_index, obs.ptr, X)
     else:
         xc = obs.cam_points(X[track_of])
@@ -195,6 +265,41 @@ def reprojection_errors(rec, obs: Observations, points, track_of=None):
         uv = project(cameras[cid], xc[rows])   # NaN in, NaN out
         err[rows] = _distance(uv, obs.xy[rows])
     return err
+
+
+def _closed_form_errors(cameras, obs, X):
+    """`reprojection_errors` of track points X where every camera is in
+    closed form, pose, projection and distance in one pass (without the
+    (M, 3) and (M, 2) arrays between them); else None."""
+    image_camera = np.zeros(len(obs.image_R), np.int64)   # camera id of each image row
+    image_camera[obs.image_index] = obs.camera_ids
+    seen = np.zeros(len(obs.image_R), np.bool_)
+    seen[obs.image_index] = True
+    cids = np.unique(image_camera[seen]).tolist()
+    closed = [_closed_form(cameras[c]) for c in cids]
+    if not cids or None in closed:
+        return None
+    err = np.empty(len(obs.xy))
+    _closed_errors(obs.image_R, obs.image_t, obs.image_index, obs.ptr, X,
+                   np.searchsorted(cids, image_camera), np.array([c[0] for c in closed], np.bool_),
+                   np.array([c[1] for c in closed], np.float64).reshape(-1, 8), obs.xy, err)
+    return err
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _closed_errors(R, t, idx, ptr, X, image_camera, distorted, P, xy, out):
+    """`reprojection_errors` of the tracks' points X (T, 3) where every
+    camera is in closed form: as `_to_cam_tracks`, `project` and `_distance`."""
+    for k in prange(len(ptr) - 1):
+        for m in range(ptr[k], ptr[k + 1]):
+            j = idx[m]
+            x = R[j, 0, 0] * X[k, 0] + R[j, 0, 1] * X[k, 1] + R[j, 0, 2] * X[k, 2] + t[j, 0]
+            y = R[j, 1, 0] * X[k, 0] + R[j, 1, 1] * X[k, 1] + R[j, 1, 2] * X[k, 2] + t[j, 1]
+            z = R[j, 2, 0] * X[k, 0] + R[j, 2, 1] * X[k, 1] + R[j, 2, 2] * X[k, 2] + t[j, 2]
+            c = image_camera[j]
+            u, v = _closed_pixel(distorted[c], P[c], x, y, z, True)
+            dx, dy = u - xy[m, 0], v - xy[m, 1]
+            out[m] = math.sqrt(dx * dx + dy * dy)
 
 
 @njit(parallel=True, cache=True)

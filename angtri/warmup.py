@@ -21,6 +21,11 @@ def main():
                            min_parallax=0.01).errors
         angtri.triangulate(f, f + [0.1, 0, 0], np.broadcast_to(np.eye(3), (64, 3, 3)),
                            np.broadcast_to([0.1, 0, 0], (64, 3)), m)
+    import pycolmap
+    from angtri.cameras import cam_rays, project
+    for model in ("PINHOLE", "SIMPLE_RADIAL"):   # the closed-form projection and unprojection
+        cam = pycolmap.Camera.create_from_model_name(1, model, 500.0, 640, 480)
+        project(cam, cam_rays(cam, rng.uniform(0, 480, (64, 2))))
     d = rng.integers(0, 255, (64, 128)).astype(np.uint8)
     epipolar_match(f, f, d, d, np.eye(3), [1.0, 0, 0], 0.01)
     if (FIXTURES / "pinhole_model").is_dir():  # a source checkout: the pipelines too

@@ -538,6 +538,25 @@ def _map_pycolmap():
     return thread
 
 
+def _keep_freed_memory():
+    """glibc's malloc maps each block over 32 MB afresh and unmaps it when it
+    is freed, so every big array a command makes pays the kernel's page
+    faults again (on this VM 1-2 ms per MB at first touch, against 0.1 ms
+    for memory the process had before: seconds for a 10 M-observation
+    model, whose stages make and drop arrays of 80-240 MB). The command line
+    asks glibc (mallopt) to serve every block from its heap and to keep what
+    is freed there for the next one; the memory goes back when the command
+    ends. Returns whether glibc took both settings (no-op elsewhere)."""
+    import ctypes
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError, TypeError):   # no C library of that kind
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4   # glibc's <malloc.h>
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return mallopt(M_MMAP_MAX, 0) == 1 and mallopt(M_TRIM_THRESHOLD, 2**31 - 1) == 1
+
+
 COMMANDS = {"retriangulate": "cmd_retriangulate", "pair": "cmd_pair",
             "evaluate": "cmd_evaluate", "triangulate": "cmd_triangulate"}
 
@@ -548,6 +567,8 @@ def main(argv=None):
         _own_signals()
         args = build_parser().parse_args(argv)
         _quiet_warnings()
+        if argv is None:   # a command of its own process (not a caller's main(argv))
+            _keep_freed_memory()
         mapping = _map_pycolmap()
         _numba_without_scipy()
         _numba_lean_cache_loads()

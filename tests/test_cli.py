@@ -246,6 +246,44 @@ def test_start_up_maps_pycolmap_beside_numba_and_drops_llvm_lock_timing():
     assert q.returncode == 0 and q.stdout.strip() == "42", q.stderr[-2000:]
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def test_command_line_keeps_freed_memory_for_its_next_arrays(tmp_path):
+    """glibc maps a 64 MB array by itself (and unmaps it when freed); after
+    `_keep_freed_memory` it comes from the heap, and once freed the heap
+    keeps it for the next one (mallinfo2: hblkhd the mapped bytes, arena
+    the heap's, fordblks its free part). A command's own process sets it."""
+    code = ("import ctypes, numpy as np\n"
+            "class Info(ctypes.Structure):\n"
+            "    _fields_ = [(n, ctypes.c_size_t) for n in ('arena ordblks smblks hblks hblkhd '\n"
+            "               'usmblks fsmblks uordblks fordblks keepcost').split()]\n"
+            "libc = ctypes.CDLL(None)\n"
+            "libc.mallinfo2.restype = Info\n"
+            "MB = 2**20\n"
+            "a = np.ones(64 * MB // 8); before = libc.mallinfo2(); del a\n"
+            "assert before.hblkhd >= 64 * MB, before.hblkhd\n"
+            "from angtri.cli.main import _keep_freed_memory\n"
+            "assert _keep_freed_memory()\n"
+            "a = np.ones(64 * MB // 8); during = libc.mallinfo2(); del a\n"
+            "after = libc.mallinfo2()\n"
+            "assert during.hblkhd < 8 * MB and during.arena >= 64 * MB, (during.hblkhd, during.arena)\n"
+            "assert after.arena >= 64 * MB and after.fordblks >= 64 * MB, (after.arena, after.fordblks)\n"
+            "b = np.ones(64 * MB // 8); again = libc.mallinfo2()\n"
+            "assert again.arena == after.arena, (again.arena, after.arena)\n"
+            "print('ok')\n")
+    q = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert q.returncode == 0 and q.stdout.strip() == "ok", q.stderr[-2000:]
+    command = code.split("MB = 2**20")[0] + (
+        "import sys\n"
+        "from angtri.cli import main as m\n"
+        f"sys.argv = ['angtri', 'retriangulate', {str(FIXTURES / 'pinhole_model')!r}, '-o', "
+        f"{str(tmp_path / 'o')!r}, '-q']\n"
+        "assert m.main() == 0\n"
+        "a = np.ones(2**26 // 8)\n"
+        "print(libc.mallinfo2().hblkhd < 2**23)\n")
+    q = subprocess.run([sys.executable, "-c", command], capture_output=True, text=True, timeout=120)
+    assert q.returncode == 0 and q.stdout.strip() == "True", q.stderr[-2000:]
+
+
 def test_start_up_skips_scipy_and_leaves_it_importable(tmp_path):
     """numba's first load imports scipy.linalg (a third of its start-up)
     only to probe for BLAS, which no angtri kernel calls: the command line

@@ -199,6 +199,63 @@ def test_observations_match_pycolmap_objects():
     np.testing.assert_allclose(r.points, truth, atol=1e-6)
 
 
+@pytest.mark.parametrize("second", ["OPENCV", "FULL_OPENCV"])
+def test_reprojection_errors_equal_pycolmaps_projection(second):
+    """Per observation, |img_from_cam(R X + t) - xy| by pycolmap's objects:
+    SIMPLE_RADIAL + OPENCV takes the one-pass closed-form path, with
+    FULL_OPENCV the per-camera one; a point behind a camera gives NaN."""
+    rec = _two_camera_model()
+    if second == "FULL_OPENCV":
+        rec.cameras[2].model = pycolmap.CameraModelId.FULL_OPENCV
+        rec.cameras[2].params = [500.0, 510.0, 400.0, 300.0, 0.01, -0.02, 0.001, 0.002,
+                                 0.0, 0.0, 0.0, 0.0]
+    obs = observations(rec)
+    rng = np.random.default_rng(5)
+    X = obs.xyz + rng.normal(0, 0.02, obs.xyz.shape)
+    X[4] = obs.centres[obs.ptr[4]] - 3 * obs.dirs[obs.ptr[4]]   # behind its first camera
+    ours = reprojection_errors(rec, obs, X)
+    theirs = np.empty(len(obs.xy))
+    for k in range(len(X)):
+        for o in range(obs.ptr[k], obs.ptr[k + 1]):
+            img = rec.images[int(obs.image_ids[o])]
+            uv = img.camera.img_from_cam(img.cam_from_world() * X[k])
+            theirs[o] = np.nan if uv is None else np.linalg.norm(np.asarray(uv) - obs.xy[o])
+    assert np.isnan(theirs[obs.ptr[4]])
+    np.testing.assert_array_equal(np.isnan(ours), np.isnan(theirs))
+    np.testing.assert_allclose(ours, theirs, rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("model, params", [
+    ("SIMPLE_PINHOLE", [500, 320, 240]), ("PINHOLE", [500, 510, 321, 239]),
+    ("SIMPLE_RADIAL", [500, 320, 240, -0.3]), ("RADIAL", [500, 320, 240, -0.3, 0.05]),
+    ("OPENCV", [500, 510, 321, 239, -0.3, 0.05, 0.002, -0.003])])
+def test_closed_form_camera_models_equal_pycolmaps(model, params):
+    """`project` (all five) and `cam_rays` (the pinholes) evaluate these models
+    themselves: pycolmap's own img_from_cam / cam_ray_from_img are the truth,
+    NaNs (behind the camera, |z| below machine epsilon) included."""
+    from angtri.cameras import _closed_form, cam_rays, project
+    cam = pycolmap.Camera.create_from_model_name(1, model, 1.0, 640, 480)
+    cam.params = params
+    assert _closed_form(cam) is not None   # the path under test, not pycolmap's
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(20000, 3)) * [1, 1, 2]
+    X[:9] = [[0.1, 0.2, 1.0], [0.1, 0.2, 0.0], [0.1, 0.2, 1e-17], [0.1, 0.2, 3e-16],
+             [0.1, 0.2, -1.0], [0, 0, 1e-300], [np.nan, 0, 1], [1, 2, -1e-17], [1, 2, 2.2e-16]]
+    for check in (True, False):
+        ours, theirs = project(cam, X, check), np.asarray(cam.img_from_cam(X, check_cheirality=check))
+        np.testing.assert_array_equal(np.isnan(ours), np.isnan(theirs))
+        assert np.isnan(ours[1]).all() and np.isnan(ours[4]).all() == check
+        np.testing.assert_allclose(ours, theirs, rtol=1e-13, atol=1e-9)
+    xy = rng.uniform(-200, 900, (5000, 2))
+    xy[0] = np.nan
+    if model.endswith("PINHOLE"):
+        rays = cam_rays(cam, xy)
+        np.testing.assert_array_equal(np.isnan(rays), np.isnan(cam.cam_ray_from_img(xy)))
+        np.testing.assert_allclose(rays, cam.cam_ray_from_img(xy), rtol=1e-14, atol=1e-15)
+    else:   # the distorted models' unprojection is pycolmap's
+        np.testing.assert_array_equal(cam_rays(cam, xy), cam.cam_ray_from_img(xy))
+
+
 @pytest.mark.parametrize("kind", ["pinhole", "fisheye", "equirect"])
 def test_pixel_metric_is_first_order_reprojection_error(kind):
     from angtri.cameras import pixel_metric
