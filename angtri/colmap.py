@@ -756,7 +756,7 @@ def _write_images_bin(path, imgs, points2D):
             f.write(p.data)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)   # nogil: the pipeline writes beside its report
 def _fill_points3D(buf, head, el, ptr):
     """Interleave the 51-byte point records `head` (T, 51) and their track
     elements `el` (8 bytes each, (M*8,)) into buf after its u64 count."""

@@ -1,6 +1,8 @@
 """`angtri retriangulate` as a library call: model folder in, output folder out."""
 import math
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -110,54 +112,88 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
     np.degrees(ours_ang, out=ours_ang)
     timing["errors"] = time.perf_counter() - t
 
-    t = time.perf_counter()
     step("writing outputs")
+    t_write = time.perf_counter()
     kept = np.flatnonzero(tr.kept)
     colors, unreadable = obs.rgb, []
     if images is not None:
         colors, unreadable = colours_from_images(rec, obs, tr.inlier, files, obs.rgb)
-    points2D, points3D = model_points(arrays["files"], obs, tr.inlier, kept, tr.points,
-                                      colors, rep_mean)
     options = {"model": str(model_dir), "method": method, "max_error_deg": max_error_deg,
                "min_parallax_deg": min_parallax_deg, "max_pairs": max_pairs, "refine": refine,
                "images": None if images is None else str(images)}
-    rep = {
-        "method": method,
-        "run": report.run_info(options),
-        "options": options,
-        "model": {"images": int(rec.num_images()), "cameras": int(rec.num_cameras()),
-                  "camera_models": sorted({c.model_name for c in rec.cameras.values()})},
-        "counts": {"tracks": int(len(tr.kept)), "kept": int(len(kept)),
-                   "discarded": report.discarded(tr.reasons),
-                   "observations": int(len(obs.xy)), "inlier_observations": int(tr.inlier.sum())},
-        "images": None if images is None else {
-            "found": len(files), "missing": len(missing), "unreadable": len(unreadable),
-            "missing_names": (missing + unreadable)[:50]},
-        "input": {"angular_error_deg": report.stats(ang_in),
-                  "reprojection_error_px": report.stats(rep_in)},
-        "ours": {"angular_error_deg": report.stats(ours_ang),
-                 "reprojection_error_px": report.stats(ours_rep)},
-        "ours_all_observations_of_kept_tracks": {
-            "angular_error_deg": report.stats(tr.errors[kept_rows], DEG),
-            "reprojection_error_px": report.stats(rep_ours[kept_rows])},
-        "moved": report.stats(np.linalg.norm(tr.points[kept] - original[kept], axis=1)),
-        "timing_s": timing,
-    }
     with export.atomic_dir(output, overwrite, inputs) as tmp:
-        export.write_ply(tmp / "points.ply", tr.points[kept], colors[kept],
-                         error=np.degrees(res.mean_error), parallax=np.degrees(res.parallax),
-                         n_inliers=res.n_inliers, **export.split_id(res.point_ids))
-        (tmp / "sparse").mkdir()
-        colmap.write_binary(tmp / "sparse", model_dir, arrays["files"], points2D, points3D)
-        timing["write"] = time.perf_counter() - t
-        t = time.perf_counter()
-        timing["total"] = t - t_start   # so far; the final figure goes into report.json
-        _html(tmp / "report.html", rep, rec, (ang_in, ours_ang), (rep_in, ours_rep), tr, rep_ours, obs,
-              n_in, rep_mean)
-        timing["report"] = time.perf_counter() - t
+        def write_model():
+            t = time.perf_counter()
+            points2D, points3D = model_points(arrays["files"], obs, tr.inlier, kept, tr.points,
+                                              colors, rep_mean)
+            timing["write.tracks"] = time.perf_counter() - t
+            t = time.perf_counter()
+            (tmp / "sparse").mkdir()
+            colmap.write_binary(tmp / "sparse", model_dir, arrays["files"], points2D, points3D)
+            timing["write.model"] = time.perf_counter() - t
+
+        # The model is written in a thread while this one measures and draws
+        # the report, then writes the cloud: the writer's kernels and file
+        # writes release the GIL, and it launches no parallel kernel (this
+        # thread alone does).
+        with _in_thread(write_model):
+            t = time.perf_counter()
+            rep = {
+                "method": method,
+                "run": report.run_info(options),
+                "options": options,
+                "model": {"images": int(rec.num_images()), "cameras": int(rec.num_cameras()),
+                          "camera_models": sorted({c.model_name for c in rec.cameras.values()})},
+                "counts": {"tracks": int(len(tr.kept)), "kept": int(len(kept)),
+                           "discarded": report.discarded(tr.reasons),
+                           "observations": int(len(obs.xy)), "inlier_observations": int(tr.inlier.sum())},
+                "images": None if images is None else {
+                    "found": len(files), "missing": len(missing), "unreadable": len(unreadable),
+                    "missing_names": (missing + unreadable)[:50]},
+                "input": {"angular_error_deg": report.stats(ang_in),
+                          "reprojection_error_px": report.stats(rep_in)},
+                "ours": {"angular_error_deg": report.stats(ours_ang),
+                         "reprojection_error_px": report.stats(ours_rep)},
+                "ours_all_observations_of_kept_tracks": {
+                    "angular_error_deg": report.stats(tr.errors[kept_rows], DEG),
+                    "reprojection_error_px": report.stats(rep_ours[kept_rows])},
+                "moved": report.stats(np.linalg.norm(tr.points[kept] - original[kept], axis=1)),
+                "timing_s": timing,
+            }
+            page = _report_page(rep, rec, (ang_in, ours_ang), (rep_in, ours_rep), tr, rep_ours, obs,
+                                n_in, rep_mean)
+            timing["report"] = time.perf_counter() - t
+            t = time.perf_counter()
+            export.write_ply(tmp / "points.ply", tr.points[kept], colors[kept],
+                             error=np.degrees(res.mean_error), parallax=np.degrees(res.parallax),
+                             n_inliers=res.n_inliers, **export.split_id(res.point_ids))
+            timing["write.cloud"] = time.perf_counter() - t
+        timing["write"] = time.perf_counter() - t_write   # the model, the cloud and the report
         timing["total"] = time.perf_counter() - t_start
+        page(tmp / "report.html")
         report.write_json(tmp / "report.json", rep)
     return rep
+
+
+@contextmanager
+def _in_thread(fn):
+    """Run fn() in a thread for the body of the with: on leaving it (also by
+    an exception or a signal) wait for it, then raise what it raised."""
+    out = []
+
+    def run():
+        try:
+            fn()
+        except BaseException as e:   # noqa: B036  (handed to the caller's thread)
+            out.append(e)
+    thread = threading.Thread(target=run, name="angtri-writer")
+    thread.start()
+    try:
+        yield
+    finally:
+        thread.join()
+    if out:
+        raise out[0]
 
 
 def model_points(files, obs, inlier, kept, points, colours, errors):
@@ -169,7 +205,10 @@ def model_points(files, obs, inlier, kept, points, colours, errors):
     first = np.concatenate([[0], np.cumsum(n2d)]).astype(np.int64)
     is_kept = np.zeros(len(obs.ptr) - 1, bool)
     is_kept[kept] = True
-    pos = np.searchsorted(iids, obs.image_ids) if obs.image_ids.size else obs.image_ids
+    if len(obs.image_R) == len(iids):   # obs' image rows are the model's images in id order
+        pos = obs.image_index
+    else:
+        pos = np.searchsorted(iids, obs.image_ids) if obs.image_ids.size else obs.image_ids
     ids2d = np.full(int(first[-1]), colmap.INVALID_POINT3D, np.uint64)
     n_in = np.zeros(len(obs.ptr) - 1, np.int64)
     el = np.empty((int(inlier.sum()), 2), np.uint32)
@@ -196,7 +235,7 @@ def _mean_depth(X, ptr, inlier, dirs, centres):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)   # nogil: the writer thread runs it beside the report
 def _scatter_tracks(ptr, inlier, is_kept, point_ids, image_ids, p2d, pos, first, ids2d, n_in, el):
     """One pass over the observations of kept tracks that are inliers: their
     point3D id into their image's points2D (ids2d, image k at first[k]), and
@@ -267,22 +306,23 @@ def cloud_views(X, value, label):
                                "axis 3", value, label, equal=True)]
 
 
-def _html(path, rep, rec, angles, pixels, tr, rep_ours, obs, n_in, rep_mean):
-    """report.html; angles (degrees) and pixels: (the input's errors, ours
-    over the inliers)."""
+def _report_page(rep, rec, angles, pixels, tr, rep_ours, obs, n_in, rep_mean):
+    """report.html's figures and tables, drawn now; returns the function that
+    writes the page to a path, with rep's timing as it is then. angles
+    (degrees) and pixels: (the input's errors, ours over the inliers)."""
     c = rep["counts"]
     kept = tr.kept
-    summary = [("method", rep["method"]), ("model", rep["options"]["model"]),
+    rows = [("method", rep["method"]), ("model", rep["options"]["model"]),
                ("images / cameras", f"{rep['model']['images']} / {rep['model']['cameras']} "
                                     f"({', '.join(rep['model']['camera_models'])})"),
                ("tracks", c["tracks"]), ("kept", f"{c['kept']} ({100 * c['kept'] / max(c['tracks'], 1):.1f}%)"),
                ("discarded", ", ".join(f"{k}: {v}" for k, v in c["discarded"].items()) or "none"),
-               ("max error / min parallax", f"{rep['options']['max_error_deg']}° / {rep['options']['min_parallax_deg']}°"),
-               ("total time", f"{rep['timing_s'].get('total', 0):.2f} s")]
+               ("max error / min parallax", f"{rep['options']['max_error_deg']}° / {rep['options']['min_parallax_deg']}°")]
     if rep["images"]:
         im = rep["images"]
-        summary.append(("colour images", f"{im['found']} found, {im['missing']} missing, "
+        rows.append(("colour images", f"{im['found']} found, {im['missing']} missing, "
                                          f"{im['unreadable']} unreadable (those keep the input colours)"))
+    summary = lambda: rows + [("total time", f"{rep['timing_s'].get('total', 0):.2f} s")]  # noqa: E731
     stat_rows = [("input angular error", rep["input"]["angular_error_deg"], "°"),
                  ("ours angular error (inliers)", rep["ours"]["angular_error_deg"], "°"),
                  ("input reprojection error", rep["input"]["reprojection_error_px"], "px"),
@@ -308,5 +348,6 @@ def _html(path, rep, rec, angles, pixels, tr, rep_ours, obs, n_in, rep_mean):
     tables = [("Per image (worst mean reprojection error first)",
                ("image", "observations", "kept", "dropped", "mean reproj. px", "mean angular °"),
                per_image_rows(rec, obs, tr.inlier, rep_ours, tr.errors))]
-    report.write_html(path, f"angtri retriangulate — {rep['method']}", summary, stat_rows, figs,
-                      tables, run=rep["run"])
+    return lambda path: report.write_html(
+        path, f"angtri retriangulate — {rep['method']}", summary(), stat_rows, figs, tables,
+        run=rep["run"])

@@ -31,7 +31,7 @@ _BINS = 1 << 16
 _MAGNITUDE = 0x7FFFFFFFFFFFFFFF
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _summary(v, counts):
     """(n, sum, max) of the finite values of v; counts[b] += 1 for each, b
     the leading 16 bits of its order-preserving integer key."""
@@ -48,7 +48,7 @@ def _summary(v, counts):
     return n, total, vmax
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _gather(v, slot, fill, out):
     """The finite values whose bin has a slot, grouped by slot (fill: each
     slot's next row in out)."""
@@ -196,7 +196,7 @@ def _legend(labels, kinds=None):
     return body
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _finite_range(v):
     """(number of finite values, their min, their max) in one pass."""
     n, lo, hi = 0, np.inf, -np.inf
@@ -208,7 +208,7 @@ def _finite_range(v):
     return n, lo, hi
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _counts(v, edges):
     """Histogram of the finite values of v over equal-width `edges`, values
     outside clipped into the first or last bin (one pass, no copies)."""

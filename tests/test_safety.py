@@ -596,3 +596,34 @@ def test_odd_points3D_lines_go_to_the_line_by_line_parse(tmp_path, edit, message
     else:
         with pytest.raises(colmap.ModelError, match=f"line .*{message}"):
             colmap.read_files(d)
+
+
+def test_model_writer_errors_and_interrupts_leave_nothing(tmp_path, monkeypatch):
+    """The model is written in a thread beside the report: its error reaches
+    the caller (and no output is left), and an interrupt of the report waits
+    for the writer before the temporary folder goes."""
+    from angtri import colmap, pipeline
+    write_binary = colmap.write_binary
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(colmap, "write_binary", full)
+    with pytest.raises(OSError, match="No space left"):
+        pipeline.run_retriangulate(FIXTURES / "pinhole_model", tmp_path / "out")
+    assert sorted(e.name for e in tmp_path.iterdir()) == []
+
+    done = []
+
+    def slow(folder, *a, **k):
+        time.sleep(0.5)
+        write_binary(folder, *a, **k)
+        done.append(sorted(e.name for e in Path(folder).iterdir()))
+    monkeypatch.setattr(colmap, "write_binary", slow)
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(pipeline, "_report_page", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_retriangulate(FIXTURES / "pinhole_model", tmp_path / "out")
+    assert done and "points3D.bin" in done[0]   # the writer ended before the folder went
+    assert sorted(e.name for e in tmp_path.iterdir()) == []
