@@ -4,7 +4,9 @@
 `pycolmap.Reconstruction` (CSR: track k owns rows ptr[k]:ptr[k+1]); rays come
 from `pycolmap.Camera.cam_ray_from_img` (and `cam_rays` below for the
 fisheye case pycolmap folds), so every COLMAP camera model works,
-back-facing rays of fisheye and 360-degree cameras included.
+back-facing rays of fisheye and 360-degree cameras included. The
+perspective models with a closed form are evaluated here in parallel
+(`_closed_form`), with pycolmap as the reference in the tests.
 """
 import math
 from dataclasses import dataclass
@@ -78,8 +80,8 @@ def _closed_form(cam):
 
 @njit(inline="always", cache=True, error_model="numpy")
 def _closed_pixel(distorted, p, x, y, z, check):
-    """COLMAP's ImgFromCam: NaN where |z| is below machine epsilon, or z is
-    when `check` (its cheirality test)."""
+    """COLMAP's ImgFromCam of camera-frame (x, y, z): NaN where |z| is below
+    machine epsilon and, with `check` (its cheirality test), where z is."""
     if abs(z) < _DBL_EPSILON or (check and z < _DBL_EPSILON):
         return np.nan, np.nan
     u, v = x / z, y / z
