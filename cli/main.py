@@ -592,6 +592,12 @@ def main(argv=None):
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"angtri: error: {msg}", file=sys.stderr)
         return EXIT_FAILURE
+    except Exception:
+        # a signal that C code took and re-raised as an error of its own kind
+        # (numpy's import turns it into ImportError): still an interruption
+        if _RECEIVED:
+            return _stopped(_RECEIVED[0])
+        raise
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
     return 0
