@@ -69,9 +69,13 @@ def test_cameras_and_poses_are_bit_identical(tmp_path):
     binary = tmp_path / "bin"
     binary.mkdir()
     pycolmap.Reconstruction(str(fx / "model")).write_binary(str(binary))
-    for model in (fx / "model", binary):
+    from concurrent.futures import ThreadPoolExecutor
+    models = (fx / "model", binary)
+    with ThreadPoolExecutor(2) as pool:   # the text and the binary model at once
+        runs = list(pool.map(lambda m: run(m, "--images", fx / "images", "-o",
+                                           tmp_path / f"out-{m.name}", "-q"), models))
+    for model, p in zip(models, runs):
         out = tmp_path / f"out-{model.name}"
-        p = run(model, "--images", fx / "images", "-o", out, "-q")
         assert p.returncode == 0, p.stderr
         a, b = pycolmap.Reconstruction(str(model)), pycolmap.Reconstruction(str(out / "sparse"))
         assert sorted(a.images) == sorted(b.images)

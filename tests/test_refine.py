@@ -20,8 +20,25 @@ def _angles(obs, k, rows, X):
     return np.arctan2(np.linalg.norm(np.cross(d, v), axis=1), (d * v).sum(1))
 
 
-CRITERIA = {"l1": lambda th: th.sum(), "l2": lambda th: (np.sin(th) ** 2).sum(),
-            "midpoint": lambda th: (np.sin(th) ** 2).sum(), "linf": lambda th: th.max()}
+def _angle_list(obs, rows):
+    """X (3,) -> the same angles as `_angles`, in plain Python floats: for
+    Nelder-Mead's 10^4-10^5 calls per track on 3-7 rays (7x faster than
+    numpy on arrays this short)."""
+    data = [tuple(obs.dirs[o].tolist()) + tuple(obs.centres[o].tolist()) for o in rows]
+
+    def angles(X):
+        x0, x1, x2 = X.tolist()
+        out = []
+        for d0, d1, d2, c0, c1, c2 in data:
+            v0, v1, v2 = x0 - c0, x1 - c1, x2 - c2
+            a, b, c = d1 * v2 - d2 * v1, d2 * v0 - d0 * v2, d0 * v1 - d1 * v0
+            out.append(math.atan2(math.sqrt(a * a + b * b + c * c), d0 * v0 + d1 * v1 + d2 * v2))
+        return out
+    return angles
+
+
+CRITERIA = {"l1": sum, "l2": lambda th: sum(math.sin(a) ** 2 for a in th),
+            "midpoint": lambda th: sum(math.sin(a) ** 2 for a in th), "linf": max}
 # Relative gaps allowed: Nelder-Mead's own precision here is ~1e-14; l1 is
 # minimised with each term smoothed as sqrt(theta^2 + 1e-24), so within
 # n 1e-12 rad of the sum (~1e-10 of it), and where its optimum lies a few
@@ -41,7 +58,10 @@ def test_angular_refine_reaches_the_methods_own_optimum(kind, method):
     gaps, gains, on_ray = [], [], 0
     for k in np.flatnonzero(ours.kept)[:20]:
         rows = np.arange(obs.ptr[k], obs.ptr[k + 1])[ours.inlier[obs.ptr[k]:obs.ptr[k + 1]]]
-        f = lambda X: crit(_angles(obs, k, rows, X))  # noqa: E731
+        angles = _angle_list(obs, rows)
+        np.testing.assert_allclose(angles(ours.points[k]), _angles(obs, k, rows, ours.points[k]),
+                                   rtol=1e-12, atol=1e-15)
+        f = lambda X: crit(angles(X))  # noqa: E731
         best = min(minimize(f, x0, method="Nelder-Mead",
                             options=dict(xatol=1e-11, fatol=1e-17, maxfev=20000)).fun
                    for x0 in (pairwise.points[k], ours.points[k]))

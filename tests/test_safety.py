@@ -24,6 +24,14 @@ def run(*args, timeout=120, **kw):
                           timeout=timeout, **kw)
 
 
+def run_all(arglists, timeout=120, jobs=3):
+    """`run` for each argument list, a few at a time (each run is mostly its
+    own start-up: this machine's two cores take two or three at once)."""
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(jobs) as pool:
+        return list(pool.map(lambda a: run(*a, timeout=timeout), arglists))
+
+
 def one_error_line(p, code=1):
     assert p.returncode == code, (p.returncode, p.stderr)
     lines = p.stderr.strip().splitlines()
@@ -341,13 +349,14 @@ def bad_models(tmp_path):
 
 
 def test_bad_models_fail_cleanly(tmp_path):
-    for name, model in bad_models(tmp_path).items():
-        out = tmp_path / "out"
-        p = run("retriangulate", model, "-o", out, "-q", timeout=60)
+    models = bad_models(tmp_path)
+    outs = {name: tmp_path / f"out-{i}" for i, name in enumerate(models)}
+    runs = run_all([("retriangulate", m, "-o", outs[name], "-q") for name, m in models.items()])
+    for (name, model), p in zip(models.items(), runs):
         assert p.returncode == 1, (name, p.stderr)
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("angtri: error:"), (name, p.stderr)
-        assert not out.exists(), name
+        assert not outs[name].exists(), name
 
 
 def test_sparse_folder_suggests_its_model(tmp_path):
@@ -457,6 +466,7 @@ def test_bit_flips_end_cleanly(tmp_path):
     nothing written, or (a flip that leaves a valid model) a whole output."""
     rng = np.random.default_rng(7)
     src = _bin_model(tmp_path, "src")
+    flips = []
     for n in range(24):
         d = tmp_path / f"flip{n}"
         shutil.copytree(src, d)
@@ -465,8 +475,9 @@ def test_bit_flips_end_cleanly(tmp_path):
         k = int(rng.integers(0, len(data)))
         data[k] ^= 1 << int(rng.integers(0, 8))
         f.write_bytes(bytes(data))
-        out = tmp_path / f"out{n}"
-        p = run("retriangulate", d, "-o", out, "-q", timeout=60)
+        flips.append((d, f, k, tmp_path / f"out{n}"))
+    runs = run_all([("retriangulate", d, "-o", out, "-q") for d, _, _, out in flips])
+    for (d, f, k, out), p in zip(flips, runs):
         assert p.returncode in (0, 1), (f.name, k, p.stderr)
         if p.returncode:
             lines = p.stderr.strip().splitlines()
