@@ -508,36 +508,6 @@ def _numba_without_lock_events():
             ffi.unregister_lock_callback(acquire, release)
 
 
-def _map_pycolmap():
-    """Map pycolmap's library into memory (dlopen, its relocations and static
-    initialisers: 0.1 s) in a thread while numba imports, which leaves the
-    GIL free for it; `import pycolmap` then finds it mapped. Returns the
-    thread, or None where pycolmap is imported already or its library is not
-    where a wheel puts it."""
-    import ctypes
-    import importlib.machinery
-    import importlib.util
-    import os
-    import threading
-    if "pycolmap" in sys.modules:
-        return None
-    spec = importlib.util.find_spec("pycolmap")
-    dirs = list(spec.submodule_search_locations or ()) if spec else []
-    paths = [os.path.join(d, "_core" + x) for d in dirs for x in importlib.machinery.EXTENSION_SUFFIXES]
-    path = next((p for p in paths if os.path.isfile(p)), None)
-    if path is None:
-        return None
-
-    def load():
-        try:
-            ctypes.CDLL(path, mode=sys.getdlopenflags())
-        except OSError:   # `import pycolmap` will say what is wrong
-            pass
-    thread = threading.Thread(target=load, name="angtri-map-pycolmap", daemon=True)
-    thread.start()
-    return thread
-
-
 def _keep_freed_memory():
     """glibc's malloc maps each block over 32 MB afresh and unmaps it when it
     is freed, so every big array a command makes pays the kernel's page
@@ -569,13 +539,10 @@ def main(argv=None):
         _quiet_warnings()
         if argv is None:   # a command of its own process (not a caller's main(argv))
             _keep_freed_memory()
-        mapping = _map_pycolmap()
         _numba_without_scipy()
         _numba_lean_cache_loads()
         _numba_lean_unserialize()
         _numba_without_lock_events()
-        if mapping is not None:
-            mapping.join()
         import pycolmap  # noqa: F401  (angtri loaded zlib first; see angtri/__init__)
         _own_signals()
         _compile_notice(args)

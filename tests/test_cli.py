@@ -222,19 +222,12 @@ def test_elf_symbols_of_other_or_damaged_objects():
         _elf_symbols(bytes(bad))
 
 
-def test_start_up_maps_pycolmap_beside_numba_and_drops_llvm_lock_timing():
-    """The command line maps pycolmap's library in a thread while numba
-    imports (the very file `import pycolmap` then uses), and unregisters
-    numba's timing callbacks on LLVM's lock, twice harmlessly; numba still
-    compiles and runs a new function after that."""
+def test_start_up_drops_llvm_lock_timing():
+    """The command line unregisters numba's timing callbacks on LLVM's lock,
+    twice harmlessly; numba still compiles and runs a new function after
+    that."""
     code = ("import os, sys\n"
             "from angtri.cli import main as m\n"
-            "t = m._map_pycolmap()\n"
-            "t.join()\n"
-            "assert 'pycolmap' not in sys.modules\n"
-            "maps = {ln.split()[-1] for ln in open('/proc/self/maps') if '_core' in ln}\n"
-            "import pycolmap._core as c\n"
-            "assert os.path.realpath(c.__file__) in maps, (c.__file__, maps)\n"
             "from llvmlite.binding import ffi\n"
             "ours = lambda: [a for a, _ in ffi.lib._lock._cblist if a.__module__ == 'numba.core.base']\n"
             "import numba\n"
