@@ -223,38 +223,37 @@ def test_signal_where_python_cannot_raise_is_delivered_again():
     assert "Exception ignored" not in p.stderr and "Traceback" not in p.stderr, p.stderr
 
 
+def _main_with_step(tmp_path, body):
+    """`main(argv)` on the pinhole fixture in a fresh process, its numba
+    start-up step replaced by a function of the given body (source lines)."""
+    code = ("import os, signal, sys, time\n"
+            "import angtri.cli.main as m\n"
+            "def step():\n" + "".join(f"    {ln}\n" for ln in body) +
+            "m._numba_without_scipy = step\n"
+            f"sys.exit(m.main(['retriangulate', {str(FIXTURES / 'pinhole_model')!r}, "
+            f"'-o', {str(tmp_path / 'o')!r}, '-q']))\n")
+    return subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=60)
+
+
 @pytest.mark.parametrize("kind", ["ImportError", "TypeError"])
 def test_signal_that_an_import_turned_into_its_own_error(tmp_path, kind):
     """numpy's import, interrupted inside its C code, raises ImportError
     ('PyCapsule_Import could not import module "datetime"') from the
     KeyboardInterrupt: still an interruption (one line, 130, nothing
     written), not a traceback. Any error type, once a signal was taken."""
-    code = ("import os, signal, sys, time\n"
-            "import angtri.cli.main as m\n"
-            "def step():\n"
-            "    try:\n"
-            "        os.kill(os.getpid(), signal.SIGINT)\n"
-            "        time.sleep(5)\n"
-            "    except KeyboardInterrupt as e:\n"
-            f"        raise {kind}('PyCapsule_Import could not import module') from e\n"
-            "m._numba_without_scipy = step\n"
-            f"sys.exit(m.main(['retriangulate', {str(FIXTURES / 'pinhole_model')!r}, "
-            f"'-o', {str(tmp_path / 'o')!r}, '-q']))\n")
-    p = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=60)
+    p = _main_with_step(tmp_path, [
+        "try:",
+        "    os.kill(os.getpid(), signal.SIGINT)",
+        "    time.sleep(5)",
+        "except KeyboardInterrupt as e:",
+        f"    raise {kind}('PyCapsule_Import could not import module') from e"])
     assert p.returncode == 130, p.stderr
     assert p.stderr.strip().splitlines() == ["angtri: interrupted"], p.stderr
     assert not (tmp_path / "o").exists()
 
 
 def test_an_error_without_a_signal_is_not_called_an_interruption(tmp_path):
-    code = ("import sys\n"
-            "import angtri.cli.main as m\n"
-            "def step():\n"
-            "    raise ImportError('broken install')\n"
-            "m._numba_without_scipy = step\n"
-            f"sys.exit(m.main(['retriangulate', {str(FIXTURES / 'pinhole_model')!r}, "
-            f"'-o', {str(tmp_path / 'o')!r}, '-q']))\n")
-    p = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=60)
+    p = _main_with_step(tmp_path, ["raise ImportError('broken install')"])
     assert p.returncode == 1 and "broken install" in p.stderr, p.stderr
     assert "interrupted" not in p.stderr
     assert not (tmp_path / "o").exists()
