@@ -323,11 +323,32 @@ class Terminated(BaseException):
 
 
 _RECEIVED = []  # the signals taken, for exceptions that a library re-raised as its own
+_HELD = [0]     # > 0 inside a call whose callbacks must not raise (see _held)
 
 
 def _on_signal(signum, frame):
     _RECEIVED.append(signum)
+    if not _HELD[0]:
+        _raise(signum)
+
+
+def _raise(signum):
     raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
+
+
+def _held(fn):
+    """fn, with a signal taken during it raised only once it returns."""
+    def call(*args, **kwargs):
+        taken = len(_RECEIVED)
+        _HELD[0] += 1
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            _HELD[0] -= 1
+            if len(_RECEIVED) > taken and not _HELD[0]:
+                _raise(_RECEIVED[-1])
+    call.angtri_held = True
+    return call
 
 
 def _stopped(signum):
@@ -343,13 +364,17 @@ def _own_signals():
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
     sys.unraisablehook = _on_unraisable
+    sys.excepthook = _on_printed
 
 
 def _on_unraisable(u):
     """A signal taken where Python cannot raise (a weakref callback or a
     __del__: one runs at the end of every import) would be lost behind an
     "Exception ignored" traceback: a helper thread delivers it again a
-    moment later, once the main thread is back in ordinary code."""
+    moment later, once the main thread is back in ordinary code. Any other
+    such error after a signal is its after-effect, silent: the __del__ of
+    an object whose __init__ the signal cut short (llvmlite's OutputString:
+    "no attribute '_ptr'")."""
     if isinstance(u.exc_value, (KeyboardInterrupt, Terminated)) and _RECEIVED:
         import os
         import threading
@@ -357,7 +382,19 @@ def _on_unraisable(u):
         again.daemon = True
         again.start()
         return
-    sys.__unraisablehook__(u)
+    if not _RECEIVED:
+        sys.__unraisablehook__(u)
+
+
+def _on_printed(kind, value, tb):
+    """C code that prints an exception and then raises its own would show a
+    signal taken as a traceback: every extension built on numpy's C API runs
+    numpy's import_array() at its import, which on failure calls PyErr_Print
+    (this hook) and raises ImportError. Silent for a signal taken: main()
+    reports it in one line, whether that ImportError reaches it or not."""
+    if issubclass(kind, (KeyboardInterrupt, Terminated)) and _RECEIVED:
+        return
+    sys.__excepthook__(kind, value, tb)
 
 
 def _quiet_warnings():
@@ -508,6 +545,23 @@ def _numba_without_lock_events():
             ffi.unregister_lock_callback(acquire, release)
 
 
+def _llvm_calls_hold_signals():
+    """LLVM calls back into Python from inside the engine's calls that
+    resolve an address or finalize code: numba's object cache hands it the
+    machine code of a cached kernel there. A KeyboardInterrupt raised in
+    that callback is lost in ctypes ("Exception ignored"), LLVM goes on with
+    the kernel's empty module, and numba then writes the kernel's
+    environment to address 0: a segfault (2 of 450 Ctrl-Cs sent during
+    start-up). The command line holds a signal taken during these calls and
+    raises it as each returns. Left as it is where numba has no JitEngine."""
+    from numba.core import codegen
+    engine = getattr(codegen, "JitEngine", None)
+    for name in ("add_module", "finalize_object", "get_function_address", "get_global_value_address"):
+        fn = getattr(engine, name, None)
+        if callable(fn) and not getattr(fn, "angtri_held", False):
+            setattr(engine, name, _held(fn))
+
+
 def _keep_freed_memory():
     """glibc's malloc maps each block over 32 MB afresh and unmaps it when it
     is freed, so every big array a command makes pays the kernel's page
@@ -543,8 +597,11 @@ def main(argv=None):
         _numba_lean_cache_loads()
         _numba_lean_unserialize()
         _numba_without_lock_events()
+        _llvm_calls_hold_signals()
         import pycolmap  # noqa: F401  (angtri loaded zlib first; see angtri/__init__)
         _own_signals()
+        if _RECEIVED:  # a signal that an import printed and a library's `except` then swallowed
+            return _stopped(_RECEIVED[0])
         _compile_notice(args)
         globals()[COMMANDS[args.command]](args)
     except KeyboardInterrupt:

@@ -252,6 +252,84 @@ def test_signal_that_an_import_turned_into_its_own_error(tmp_path, kind):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("then", ["raise", "swallowed"])
+def test_signal_that_c_code_printed(tmp_path, then):
+    """numpy's import_array(), run by the import of every extension built on
+    numpy's C API, answers a failed import (here: a KeyboardInterrupt inside
+    it) with PyErr_Print, which calls sys.excepthook, and then raises
+    ImportError. CI saw the traceback that printed. PyRun_SimpleString is C
+    that ends the same way. Still one line, 130 and
+    nothing written, also when a library catches that ImportError and goes on."""
+    p = _main_with_step(tmp_path, [
+        "import ctypes",
+        "# C that runs Python and, on its failure, calls PyErr_Print (as import_array does)",
+        "failed = ctypes.pythonapi.PyRun_SimpleString(",
+        "    b'import os, signal, time; os.kill(os.getpid(), signal.SIGINT); time.sleep(5)')",
+        "assert failed == -1",
+        "try:",
+        "    raise ImportError('numpy._core.multiarray failed to import')",
+        "except ImportError:",
+        f"    {'raise' if then == 'raise' else 'pass'}"])
+    assert p.returncode == 130, p.stderr
+    assert p.stderr.strip().splitlines() == ["angtri: interrupted"], p.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_an_exception_printed_without_a_signal_still_shows(tmp_path):
+    p = _main_with_step(tmp_path, ["import ctypes",
+                                   "ctypes.pythonapi.PyRun_SimpleString(b'raise ImportError(42)')"])
+    assert p.returncode == 0 and "ImportError: 42" in p.stderr, p.stderr
+
+
+def test_signal_inside_llvms_callback_into_numba(tmp_path):
+    """LLVM asks numba's object cache for a cached kernel's machine code
+    through a ctypes callback; a KeyboardInterrupt raised there was lost
+    ("Exception ignored"), LLVM built the kernel's empty module instead and
+    numba wrote to address 0: a segfault, which CI's signal test can meet.
+    The signal waits for the engine's call to return: one line, 130."""
+    p = _main_with_step(tmp_path, [
+        "from numba.core.registry import cpu_target",
+        "ee = cpu_target.target_context.codegen()._engine._ee",
+        "hook = ee._object_cache_getbuffer",
+        "def getbuffer(module):",
+        "    buf = hook(module)",
+        "    if buf is not None and not getattr(getbuffer, 'done', False):   # a cached kernel",
+        "        getbuffer.done = True",
+        "        os.kill(os.getpid(), signal.SIGINT)",
+        "        time.sleep(0.2)",
+        "    return buf",
+        "ee._object_cache_getbuffer = getbuffer"])
+    assert p.returncode == 130, p.stderr[-3000:]
+    assert p.stderr.strip().splitlines() == ["angtri: interrupted"], p.stderr[-3000:]
+    assert not (tmp_path / "o").exists()
+
+
+def test_no_traceback_from_an_object_the_signal_left_half_made(tmp_path):
+    """A signal inside an __init__ (llvmlite's OutputString, seen in a
+    stress run) leaves an object whose __del__ then fails ("Exception
+    ignored ... no attribute '_ptr'"): after a signal, that is noise."""
+    p = _main_with_step(tmp_path, [
+        "class Half:",
+        "    def __init__(self):",
+        "        os.kill(os.getpid(), signal.SIGINT)",
+        "        time.sleep(5)",
+        "        self._ptr = 1",
+        "    def __del__(self):",
+        "        self._ptr",
+        "Half()"])
+    assert p.returncode == 130, p.stderr[-3000:]
+    assert p.stderr.strip().splitlines() == ["angtri: interrupted"], p.stderr[-3000:]
+
+
+def test_a_failing_del_without_a_signal_still_shows(tmp_path):
+    p = _main_with_step(tmp_path, [
+        "class Broken:",
+        "    def __del__(self):",
+        "        raise AttributeError('shown')",
+        "Broken()"])
+    assert p.returncode == 0 and "AttributeError: shown" in p.stderr, p.stderr[-3000:]
+
+
 def test_an_error_without_a_signal_is_not_called_an_interruption(tmp_path):
     p = _main_with_step(tmp_path, ["raise ImportError('broken install')"])
     assert p.returncode == 1 and "broken install" in p.stderr, p.stderr
