@@ -20,6 +20,16 @@ def _take_signals():
     import _signal  # built in: no file to look up, unlike `signal`
     _signal.signal(_signal.SIGINT, _early_exit)
     _signal.signal(_signal.SIGTERM, _early_exit)
+    # pycolmap's import installs glog's own SIGTERM handler (a native stack
+    # dump) until the command line puts its own back: SIGTERM waits, blocked
+    # in this thread and so in every thread started from it (numpy's
+    # OpenBLAS pool), and cli.main delivers it after that import.
+    _signal.pthread_sigmask(_signal.SIG_BLOCK, [_signal.SIGTERM])
+    global SIGTERM_HELD
+    SIGTERM_HELD = True
+
+
+SIGTERM_HELD = False   # whether the command line's start blocked SIGTERM (see _take_signals)
 
 
 def _starts_command_line():

@@ -351,6 +351,20 @@ def _held(fn):
     return call
 
 
+class _sigterm_held:
+    """SIGTERM blocked for the body, and unblocked after it where the
+    command line's start blocked it (angtri.SIGTERM_HELD): one sent
+    meanwhile is delivered, to the handler then in place, as the body ends."""
+    def __enter__(self):
+        self.mask = signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM])
+
+    def __exit__(self, *exc):
+        import angtri
+        mask = set(self.mask) - ({signal.SIGTERM} if angtri.SIGTERM_HELD else set())
+        angtri.SIGTERM_HELD = False
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
 def _stopped(signum):
     """One line for a signal taken; its exit code."""
     interrupted = signum == signal.SIGINT
@@ -598,8 +612,11 @@ def main(argv=None):
         _numba_lean_unserialize()
         _numba_without_lock_events()
         _llvm_calls_hold_signals()
-        import pycolmap  # noqa: F401  (angtri loaded zlib first; see angtri/__init__)
-        _own_signals()
+        # glog, in pycolmap's import, takes SIGTERM with a handler that dumps
+        # a native stack: the signal waits until ours is back
+        with _sigterm_held():
+            import pycolmap  # noqa: F401  (angtri loaded zlib first; see angtri/__init__)
+            _own_signals()
         if _RECEIVED:  # a signal that an import printed and a library's `except` then swallowed
             return _stopped(_RECEIVED[0])
         _compile_notice(args)

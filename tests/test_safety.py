@@ -223,10 +223,12 @@ def test_signal_where_python_cannot_raise_is_delivered_again():
     assert "Exception ignored" not in p.stderr and "Traceback" not in p.stderr, p.stderr
 
 
-def _main_with_step(tmp_path, body):
+def _main_with_step(tmp_path, body, command=False):
     """`main(argv)` on the pinhole fixture in a fresh process, its numba
-    start-up step replaced by a function of the given body (source lines)."""
+    start-up step replaced by a function of the given body (source lines);
+    command: angtri imported as the `angtri` script's start is."""
     code = ("import os, signal, sys, time\n"
+            + ("sys.argv[0] = 'angtri'\n" if command else "") +
             "import angtri.cli.main as m\n"
             "def step():\n" + "".join(f"    {ln}\n" for ln in body) +
             "m._numba_without_scipy = step\n"
@@ -328,6 +330,31 @@ def test_a_failing_del_without_a_signal_still_shows(tmp_path):
         "        raise AttributeError('shown')",
         "Broken()"])
     assert p.returncode == 0 and "AttributeError: shown" in p.stderr, p.stderr[-3000:]
+
+
+def test_sigterm_as_pycolmap_loads(tmp_path):
+    """pycolmap's import installs glog's handler for SIGTERM (a native stack
+    dump, exit -15) before the command line's own is back: a SIGTERM sent
+    just after that import (a stress run met it inside) still ends in one
+    line, 143, nothing written."""
+    p = _main_with_step(tmp_path, [
+        "import importlib.abc, importlib.machinery",
+        "class Finder(importlib.abc.MetaPathFinder):",
+        "    def find_spec(self, name, path, target=None):",
+        "        if name != 'pycolmap':",
+        "            return None",
+        "        spec = importlib.machinery.PathFinder.find_spec(name, path)",
+        "        run = spec.loader.exec_module",
+        "        def exec_module(module):",
+        "            run(module)",
+        "            os.kill(os.getpid(), signal.SIGTERM)   # glog's handler is in place",
+        "            time.sleep(0.5)",
+        "        spec.loader.exec_module = exec_module",
+        "        return spec",
+        "sys.meta_path.insert(0, Finder())"], command=True)
+    assert p.returncode == 143, p.stderr[-3000:]
+    assert p.stderr.strip().splitlines() == ["angtri: terminated"], p.stderr[-3000:]
+    assert not (tmp_path / "o").exists()
 
 
 def test_an_error_without_a_signal_is_not_called_an_interruption(tmp_path):
