@@ -178,20 +178,33 @@ def run_retriangulate(model_dir, output, method="l1", max_error_deg=2.0, min_par
 @contextmanager
 def _in_thread(fn):
     """Run fn() in a thread for the body of the with: on leaving it (also by
-    an exception or a signal) wait for it, then raise what it raised."""
-    out = []
+    an exception or a signal) wait for it, then raise what it raised. A
+    signal during that wait does not end it: the thread writes into the
+    output's temporary folder, which the caller removes only after it."""
+    out, done = [], threading.Event()
 
     def run():
         try:
             fn()
         except BaseException as e:   # noqa: B036  (handed to the caller's thread)
             out.append(e)
+        finally:
+            done.set()
     thread = threading.Thread(target=run, name="angtri-writer")
     thread.start()
     try:
         yield
     finally:
-        thread.join()
+        # not Thread.join: interrupted, Python 3.11's marks the thread as
+        # stopped while it still runs (bpo-45274's fix)
+        stopped = None
+        while not done.is_set():
+            try:
+                done.wait()
+            except BaseException as e:   # noqa: B036  (raised once the thread is done)
+                stopped = stopped or e
+        if stopped is not None:
+            raise stopped
     if out:
         raise out[0]
 

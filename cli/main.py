@@ -337,8 +337,15 @@ def _raise(signum):
 
 
 def _held(fn):
-    """fn, with a signal taken during it raised only once it returns."""
+    """fn, with a signal taken during it raised only once it returns, where
+    the main thread (the one that takes signals) calls it; as it is in the
+    others (the model writer's first kernel calls load them there)."""
+    import threading
+    main_thread = threading.main_thread()
+
     def call(*args, **kwargs):
+        if threading.current_thread() is not main_thread:
+            return fn(*args, **kwargs)
         taken = len(_RECEIVED)
         _HELD[0] += 1
         try:

@@ -357,6 +357,53 @@ def test_sigterm_as_pycolmap_loads(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_a_signal_waits_only_for_the_main_threads_held_call():
+    """Held (`_held`: LLVM's calls) in the main thread, which takes signals:
+    raised as the call returns. The model writer's thread loads kernels
+    too; while it is in such a call, the main thread still stops at once."""
+    import threading
+    from angtri.cli import main as m
+
+    def takes_signal():
+        m._on_signal(signal.SIGINT, None)
+        return "not raised in here"
+    try:
+        m._RECEIVED.clear()
+        with pytest.raises(KeyboardInterrupt):
+            m._held(takes_signal)()
+        started, release = threading.Event(), threading.Event()
+        writer = threading.Thread(target=m._held(lambda: (started.set(), release.wait(10))))
+        writer.start()
+        assert started.wait(10)
+        with pytest.raises(KeyboardInterrupt):
+            m._on_signal(signal.SIGINT, None)
+        release.set()
+        writer.join()
+        assert m._HELD == [0]
+    finally:
+        m._RECEIVED.clear()
+
+
+def test_a_signal_while_waiting_for_the_writer_waits_for_it():
+    """The model is written in a thread while the main one draws the report;
+    a signal that lands while the main thread waits for it must not leave it
+    writing into the temporary folder that the caller then removes."""
+    code = ("import os, signal, threading, time\n"
+            "from angtri.pipeline import _in_thread\n"
+            "done = []\n"
+            "def write():\n"
+            "    time.sleep(1.0)\n"
+            "    done.append(1)\n"
+            "threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start()\n"
+            "try:\n"
+            "    with _in_thread(write):\n"
+            "        pass\n"
+            "except KeyboardInterrupt:\n"
+            "    print('interrupted', 'after the writer' if done else 'while it writes')\n")
+    p = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.stdout.strip() == "interrupted after the writer", p.stdout + p.stderr
+
+
 def test_an_error_without_a_signal_is_not_called_an_interruption(tmp_path):
     p = _main_with_step(tmp_path, ["raise ImportError('broken install')"])
     assert p.returncode == 1 and "broken install" in p.stderr, p.stderr
