@@ -576,11 +576,24 @@ def _llvm_calls_hold_signals():
     start-up). The command line holds a signal taken during these calls and
     raises it as each returns. Left as it is where numba has no JitEngine."""
     from numba.core import codegen
-    engine = getattr(codegen, "JitEngine", None)
-    for name in ("add_module", "finalize_object", "get_function_address", "get_global_value_address"):
-        fn = getattr(engine, name, None)
+    _hold_in(getattr(codegen, "JitEngine", None),
+             "add_module", "finalize_object", "get_function_address", "get_global_value_address")
+
+
+def _llvmlite_frees_hold_signals():
+    """llvmlite's OutputString.close frees its C string, then forgets the
+    pointer: a signal between the two made its __del__ free it again
+    (glibc: "double free", abort; met in a SIGTERM stress run). The command
+    line holds signals through it, from before numba's import on."""
+    from llvmlite.binding import ffi
+    _hold_in(getattr(ffi, "OutputString", None), "close")
+
+
+def _hold_in(cls, *names):
+    for name in names:
+        fn = getattr(cls, name, None)
         if callable(fn) and not getattr(fn, "angtri_held", False):
-            setattr(engine, name, _held(fn))
+            setattr(cls, name, _held(fn))
 
 
 def _keep_freed_memory():
@@ -614,6 +627,7 @@ def main(argv=None):
         _quiet_warnings()
         if argv is None:   # a command of its own process (not a caller's main(argv))
             _keep_freed_memory()
+        _llvmlite_frees_hold_signals()
         _numba_without_scipy()
         _numba_lean_cache_loads()
         _numba_lean_unserialize()

@@ -357,6 +357,25 @@ def test_sigterm_as_pycolmap_loads(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_signal_as_llvmlite_frees_a_string(tmp_path):
+    """llvmlite's OutputString.close frees its C string, then forgets the
+    pointer; a SIGTERM between the two (a stress run met it) left the
+    pointer for its __del__ to free again: glibc's "double free" abort."""
+    p = _main_with_step(tmp_path, [
+        "from llvmlite.binding import ffi",
+        "free = ffi.lib.LLVMPY_DisposeString",
+        "def dispose(ptr):",
+        "    free(ptr)",
+        "    if ptr.value is not None and not getattr(dispose, 'done', False):   # a real string",
+        "        dispose.done = True",
+        "        os.kill(os.getpid(), signal.SIGTERM)",
+        "        time.sleep(0.2)",
+        "ffi.lib._fntab['LLVMPY_DisposeString'] = dispose"])
+    assert p.returncode == 143, p.stderr[-3000:]
+    assert p.stderr.strip().splitlines() == ["angtri: terminated"], p.stderr[-3000:]
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_signal_waits_only_for_the_main_threads_held_call():
     """Held (`_held`: LLVM's calls) in the main thread, which takes signals:
     raised as the call returns. The model writer's thread loads kernels
