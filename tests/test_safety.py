@@ -237,6 +237,14 @@ def _main_with_step(tmp_path, body, command=False):
     return subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=60)
 
 
+def _assert_stopped(p, tmp_path, word):
+    """The run ended by a signal as it should: one line, its exit code, no output."""
+    code = {"interrupted": 130, "terminated": 143}[word]
+    assert p.returncode == code, p.stderr[-3000:]
+    assert p.stderr.strip().splitlines() == [f"angtri: {word}"], p.stderr[-3000:]
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize("kind", ["ImportError", "TypeError"])
 def test_signal_that_an_import_turned_into_its_own_error(tmp_path, kind):
     """numpy's import, interrupted inside its C code, raises ImportError
@@ -249,9 +257,7 @@ def test_signal_that_an_import_turned_into_its_own_error(tmp_path, kind):
         "    time.sleep(5)",
         "except KeyboardInterrupt as e:",
         f"    raise {kind}('PyCapsule_Import could not import module') from e"])
-    assert p.returncode == 130, p.stderr
-    assert p.stderr.strip().splitlines() == ["angtri: interrupted"], p.stderr
-    assert not (tmp_path / "o").exists()
+    _assert_stopped(p, tmp_path, "interrupted")
 
 
 @pytest.mark.parametrize("then", ["raise", "swallowed"])
@@ -272,9 +278,7 @@ def test_signal_that_c_code_printed(tmp_path, then):
         "    raise ImportError('numpy._core.multiarray failed to import')",
         "except ImportError:",
         f"    {'raise' if then == 'raise' else 'pass'}"])
-    assert p.returncode == 130, p.stderr
-    assert p.stderr.strip().splitlines() == ["angtri: interrupted"], p.stderr
-    assert not (tmp_path / "o").exists()
+    _assert_stopped(p, tmp_path, "interrupted")
 
 
 def test_an_exception_printed_without_a_signal_still_shows(tmp_path):
@@ -301,9 +305,7 @@ def test_signal_inside_llvms_callback_into_numba(tmp_path):
         "        time.sleep(0.2)",
         "    return buf",
         "ee._object_cache_getbuffer = getbuffer"])
-    assert p.returncode == 130, p.stderr[-3000:]
-    assert p.stderr.strip().splitlines() == ["angtri: interrupted"], p.stderr[-3000:]
-    assert not (tmp_path / "o").exists()
+    _assert_stopped(p, tmp_path, "interrupted")
 
 
 def test_no_traceback_from_an_object_the_signal_left_half_made(tmp_path):
@@ -319,8 +321,7 @@ def test_no_traceback_from_an_object_the_signal_left_half_made(tmp_path):
         "    def __del__(self):",
         "        self._ptr",
         "Half()"])
-    assert p.returncode == 130, p.stderr[-3000:]
-    assert p.stderr.strip().splitlines() == ["angtri: interrupted"], p.stderr[-3000:]
+    _assert_stopped(p, tmp_path, "interrupted")
 
 
 def test_a_failing_del_without_a_signal_still_shows(tmp_path):
@@ -352,9 +353,7 @@ def test_sigterm_as_pycolmap_loads(tmp_path):
         "        spec.loader.exec_module = exec_module",
         "        return spec",
         "sys.meta_path.insert(0, Finder())"], command=True)
-    assert p.returncode == 143, p.stderr[-3000:]
-    assert p.stderr.strip().splitlines() == ["angtri: terminated"], p.stderr[-3000:]
-    assert not (tmp_path / "o").exists()
+    _assert_stopped(p, tmp_path, "terminated")
 
 
 def test_signal_as_llvmlite_frees_a_string(tmp_path):
@@ -371,9 +370,7 @@ def test_signal_as_llvmlite_frees_a_string(tmp_path):
         "        os.kill(os.getpid(), signal.SIGTERM)",
         "        time.sleep(0.2)",
         "ffi.lib._fntab['LLVMPY_DisposeString'] = dispose"])
-    assert p.returncode == 143, p.stderr[-3000:]
-    assert p.stderr.strip().splitlines() == ["angtri: terminated"], p.stderr[-3000:]
-    assert not (tmp_path / "o").exists()
+    _assert_stopped(p, tmp_path, "terminated")
 
 
 def test_a_signal_waits_only_for_the_main_threads_held_call():
