@@ -26,6 +26,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from ._geometry import angle_between, angle_pair as _angle_pair, cross as _cross, dot as _dot
+
 OK, BEHIND, LARGE_ERROR, LOW_PARALLAX, DEGENERATE = 0, 1, 2, 3, 4
 # Corrected rays closer to parallel than this (sin of their angle) have no
 # meaningful finite intersection in float64.
@@ -46,23 +48,6 @@ def _load(f0, f1, R, t, i):
             R[r, 1, 0] * a0 + R[r, 1, 1] * a1 + R[r, 1, 2] * a2,
             R[r, 2, 0] * a0 + R[r, 2, 1] * a1 + R[r, 2, 2] * a2,
             f1[j, 0], f1[j, 1], f1[j, 2], t[k, 0], t[k, 1], t[k, 2])
-
-
-@njit(**_INLINE)
-def _cross(a0, a1, a2, b0, b1, b2):
-    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
-
-
-@njit(**_INLINE)
-def _dot(a0, a1, a2, b0, b1, b2):
-    return a0 * b0 + a1 * b1 + a2 * b2
-
-
-@njit(**_INLINE)
-def _angle_pair(a0, a1, a2, b0, b1, b2):
-    """(|a x b|^2, a . b): the angle between a and b is atan2(sqrt(.), .)."""
-    c0, c1, c2 = _cross(a0, a1, a2, b0, b1, b2)
-    return c0 * c0 + c1 * c1 + c2 * c2, _dot(a0, a1, a2, b0, b1, b2)
 
 
 @njit(**_INLINE)
@@ -150,66 +135,64 @@ def _finish(i, m, c, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
 
 
 # --- ray corrections: (m0, m1, t) -> (m0', m1') on one epipolar plane ------
+# Written once for both layouts: the per-point kernels call them on a
+# point's nine numbers, the structure-of-arrays kernels inside their
+# vectorised loops.
 
 @njit(**_INLINE)
-def _correct_l1(m):
-    """Lemma 2: move only the ray that needs the smaller pivot.
-
-    |m0^ x t| <= |m1^ x t| is tested as |m0 x t|^2 |m1|^2 <= |m1 x t|^2 |m0|^2.
-    """
-    m00, m01, m02, m10, m11, m12, t0, t1, t2 = m
+def correct_l1(m00, m01, m02, m10, m11, m12, t0, t1, t2):
+    """Lemma 2: move only the ray that needs the smaller pivot, onto the plane
+    of the other ray and t. |m0^ x t| <= |m1^ x t| is tested as
+    |m0 x t|^2 |m1|^2 <= |m1 x t|^2 |m0|^2; the moved ray comes scaled by
+    |n|^2 (no division, see the speed notes). Choices are selects, so that
+    the structure-of-arrays loops vectorise."""
     a0, a1, a2 = _cross(m00, m01, m02, t0, t1, t2)
     b0, b1, b2 = _cross(m10, m11, m12, t0, t1, t2)
     aa = _dot(a0, a1, a2, a0, a1, a2) * _dot(m10, m11, m12, m10, m11, m12)
     bb = _dot(b0, b1, b2, b0, b1, b2) * _dot(m00, m01, m02, m00, m01, m02)
-    if aa <= bb:  # project m0 onto the plane of m1 and t (normal b), times |b|^2
-        s, w = _dot(m00, m01, m02, b0, b1, b2), _dot(b0, b1, b2, b0, b1, b2)
-        return w * m00 - s * b0, w * m01 - s * b1, w * m02 - s * b2, m10, m11, m12
-    s, w = _dot(m10, m11, m12, a0, a1, a2), _dot(a0, a1, a2, a0, a1, a2)
-    return m00, m01, m02, w * m10 - s * a0, w * m11 - s * a1, w * m12 - s * a2
+    s0 = aa <= bb            # move m0 onto the plane of m1 (normal b), else m1
+    q0, q1, q2 = (b0 if s0 else a0), (b1 if s0 else a1), (b2 if s0 else a2)
+    p0, p1, p2 = (m00 if s0 else m10), (m01 if s0 else m11), (m02 if s0 else m12)
+    w = _dot(q0, q1, q2, q0, q1, q2)
+    s = _dot(p0, p1, p2, q0, q1, q2)
+    c0, c1, c2 = w * p0 - s * q0, w * p1 - s * q1, w * p2 - s * q2
+    return ((c0 if s0 else m00), (c1 if s0 else m01), (c2 if s0 else m02),
+            (m10 if s0 else c0), (m11 if s0 else c1), (m12 if s0 else c2))
 
 
 @njit(**_INLINE)
-def _correct_linf(m):
+def correct_linf(m00, m01, m02, m10, m11, m12, t0, t1, t2):
     """Lemma 4: the plane at equal angle to both rays, the better of two.
-
     Its normal is (m0^ +- m1^) x t, the sign that gives the longer normal.
     With a = m0 x t and b = m1 x t that normal is a/|m0| +- b/|m1|, which
     points along |m1|^2 a +- |m0||m1| b (one square root, no division), and
     |a/|m0| + b/|m1||^2 - |a/|m0| - b/|m1||^2 has the sign of a . b, so no
-    second candidate is built.
-    """
-    m00, m01, m02, m10, m11, m12, t0, t1, t2 = m
+    second candidate is built."""
     a0, a1, a2 = _cross(m00, m01, m02, t0, t1, t2)
     b0, b1, b2 = _cross(m10, m11, m12, t0, t1, t2)
     n1 = _dot(m10, m11, m12, m10, m11, m12)
     r = math.sqrt(_dot(m00, m01, m02, m00, m01, m02) * n1)
-    if _dot(a0, a1, a2, b0, b1, b2) < 0.0:
-        r = -r
+    r = -r if _dot(a0, a1, a2, b0, b1, b2) < 0.0 else r
     return _project2(m00, m01, m02, m10, m11, m12,
                      n1 * a0 + r * b0, n1 * a1 + r * b1, n1 * a2 + r * b2)
 
 
 @njit(**_INLINE)
-def _correct_l2(m):
-    """Lemma 3 without the SVD.
-
-    The unit normal n perpendicular to t that minimises (n.m0^)^2 + (n.m1^)^2
-    is the eigenvector of the smallest eigenvalue of the 2x2 matrix
-    M = sum_i p_i p_i^T / |m_i|^2, p_i = m_i in a basis (a, b) of the plane
-    normal to t: exact also at zero residual, where the paper's SVD form is
-    ambiguous. a = t x e_k (e_k the axis where |t| is smallest) and
-    b = t x a / |t| have equal lengths, so M is only scaled, which leaves its
-    eigenvectors as they are.
-    """
-    m00, m01, m02, m10, m11, m12, t0, t1, t2 = m
+def correct_l2(m00, m01, m02, m10, m11, m12, t0, t1, t2):
+    """Lemma 3 without the SVD. The unit normal n perpendicular to t that
+    minimises (n.m0^)^2 + (n.m1^)^2 is the eigenvector of the smallest
+    eigenvalue of the 2x2 matrix M = sum_i p_i p_i^T / |m_i|^2, p_i = m_i in
+    a basis (a, b) of the plane normal to t: exact also at zero residual,
+    where the paper's SVD form is ambiguous. a = t x e_k (e_k the axis where
+    |t| is smallest) and b = t x a / |t| have equal lengths, so M is only
+    scaled, which leaves its eigenvectors as they are; the eigenvector comes
+    in the form free of cancellation."""
     x, y, z = abs(t0), abs(t1), abs(t2)
-    if x <= y and x <= z:
-        a0, a1, a2 = 0.0, t2, -t1
-    elif y <= z:
-        a0, a1, a2 = -t2, 0.0, t0
-    else:
-        a0, a1, a2 = t1, -t0, 0.0
+    kx = (x <= y) & (x <= z)
+    ky = (~kx) & (y <= z)
+    a0 = 0.0 if kx else (-t2 if ky else t1)
+    a1 = t2 if kx else (0.0 if ky else -t0)
+    a2 = -t1 if kx else (t0 if ky else 0.0)
     b0, b1, b2 = _cross(t0, t1, t2, a0, a1, a2)
     w = 1.0 / math.sqrt(_dot(t0, t1, t2, t0, t1, t2))
     b0, b1, b2 = b0 * w, b1 * w, b2 * w
@@ -221,12 +204,11 @@ def _correct_l2(m):
     B = p0 * q0 * w0 + p1 * q1 * w1
     C = q0 * q0 * w0 + q1 * q1 * w1
     h = math.sqrt(0.25 * (A - C) * (A - C) + B * B)
-    # Eigenvector of the smallest eigenvalue, in the form free of cancellation.
     g = -0.5 * abs(A - C) - h
     ge = A >= C
     u = B if ge else g
     v = g if ge else B
-    u = 1.0 if (u == 0.0) & (v == 0.0) else u  # M isotropic: every plane is optimal
+    u = 1.0 if (u == 0.0) & (v == 0.0) else u
     return _project2(m00, m01, m02, m10, m11, m12,
                      u * a0 + v * b0, u * a1 + v * b1, u * a2 + v * b2)
 
@@ -257,6 +239,16 @@ def _finish_midpoint(i, m, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
     _classify(i, x0, x1, x2, lam0, lam1, e0, e1, par, th, out_x, out_s)
 
 
+@njit(**_INLINE)
+def _corrected(m, which):
+    """The correction `which` (1: l1, 2: l2, 3: linf) of a point's (m0, m1, t)."""
+    if which == 1:
+        return correct_l1(m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8])
+    if which == 2:
+        return correct_l2(m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8])
+    return correct_linf(m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8])
+
+
 # --- one compiled pass per method ------------------------------------------
 
 _OPTS = dict(parallel=True, cache=True, error_model="numpy", nogil=True,
@@ -274,7 +266,7 @@ def kernel_midpoint(f0, f1, R, t, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
 def kernel_l1(f0, f1, R, t, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
     for i in prange(f0.shape[0]):
         m = _load(f0, f1, R, t, i)
-        _finish(i, m, _correct_l1(m), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+        _finish(i, m, _corrected(m, 1), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
 
 
 @njit(cache=True, error_model="numpy", fastmath={"contract", "arcp", "nsz"})
@@ -300,24 +292,24 @@ def kernel_l2(f0, f1, R, t, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
         mj = _load(f0, f1, R, t, j)
         mk = _load(f0, f1, R, t, k)
         ml = _load(f0, f1, R, t, l)
-        c = _correct_l2(m)
-        cj = _correct_l2(mj)
-        ck = _correct_l2(mk)
-        cl = _correct_l2(ml)
+        c = _corrected(m, 2)
+        cj = _corrected(mj, 2)
+        ck = _corrected(mk, 2)
+        cl = _corrected(ml, 2)
         _finish_call(i, m, c, th, out_x, out_s, yy_e, x_e, yy_p, x_p)
         _finish_call(j, mj, cj, th, out_x, out_s, yy_e, x_e, yy_p, x_p)
         _finish_call(k, mk, ck, th, out_x, out_s, yy_e, x_e, yy_p, x_p)
         _finish_call(l, ml, cl, th, out_x, out_s, yy_e, x_e, yy_p, x_p)
     for i in range(4 * q, n):
         m = _load(f0, f1, R, t, i)
-        _finish_call(i, m, _correct_l2(m), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+        _finish_call(i, m, _corrected(m, 2), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
 
 
 @njit(**_OPTS)
 def kernel_linf(f0, f1, R, t, th, out_x, out_s, yy_e, x_e, yy_p, x_p):
     for i in prange(f0.shape[0]):
         m = _load(f0, f1, R, t, i)
-        _finish(i, m, _correct_linf(m), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
+        _finish(i, m, _corrected(m, 3), th, out_x, out_s, yy_e, x_e, yy_p, x_p)
 
 
 KERNELS = {"midpoint": kernel_midpoint, "l1": kernel_l1, "l2": kernel_l2,
@@ -346,61 +338,6 @@ def _soa_above(yy, x, c, s):
     pos = (b < 0.0) | (yy * c * c > b * b)
     neg = (b < 0.0) & (yy * c * c < b * b)
     return pos if c >= 0.0 else neg
-
-
-@njit(**_SOA_INLINE)
-def _soa_corr_l1(m00, m01, m02, m10, m11, m12, t0, t1, t2):
-    a0, a1, a2 = _cross(m00, m01, m02, t0, t1, t2)
-    b0, b1, b2 = _cross(m10, m11, m12, t0, t1, t2)
-    aa = _dot(a0, a1, a2, a0, a1, a2) * _dot(m10, m11, m12, m10, m11, m12)
-    bb = _dot(b0, b1, b2, b0, b1, b2) * _dot(m00, m01, m02, m00, m01, m02)
-    s0 = aa <= bb            # move m0 onto the plane of m1 (normal b), else m1
-    q0, q1, q2 = (b0 if s0 else a0), (b1 if s0 else a1), (b2 if s0 else a2)
-    p0, p1, p2 = (m00 if s0 else m10), (m01 if s0 else m11), (m02 if s0 else m12)
-    w = _dot(q0, q1, q2, q0, q1, q2)
-    s = _dot(p0, p1, p2, q0, q1, q2)
-    c0, c1, c2 = w * p0 - s * q0, w * p1 - s * q1, w * p2 - s * q2
-    return ((c0 if s0 else m00), (c1 if s0 else m01), (c2 if s0 else m02),
-            (m10 if s0 else c0), (m11 if s0 else c1), (m12 if s0 else c2))
-
-
-@njit(**_SOA_INLINE)
-def _soa_corr_linf(m00, m01, m02, m10, m11, m12, t0, t1, t2):
-    a0, a1, a2 = _cross(m00, m01, m02, t0, t1, t2)
-    b0, b1, b2 = _cross(m10, m11, m12, t0, t1, t2)
-    n1 = _dot(m10, m11, m12, m10, m11, m12)
-    r = math.sqrt(_dot(m00, m01, m02, m00, m01, m02) * n1)
-    r = -r if _dot(a0, a1, a2, b0, b1, b2) < 0.0 else r
-    return _project2(m00, m01, m02, m10, m11, m12,
-                     n1 * a0 + r * b0, n1 * a1 + r * b1, n1 * a2 + r * b2)
-
-
-@njit(**_SOA_INLINE)
-def _soa_corr_l2(m00, m01, m02, m10, m11, m12, t0, t1, t2):
-    x, y, z = abs(t0), abs(t1), abs(t2)
-    kx = (x <= y) & (x <= z)
-    ky = (~kx) & (y <= z)
-    a0 = 0.0 if kx else (-t2 if ky else t1)
-    a1 = t2 if kx else (0.0 if ky else -t0)
-    a2 = -t1 if kx else (t0 if ky else 0.0)
-    b0, b1, b2 = _cross(t0, t1, t2, a0, a1, a2)
-    w = 1.0 / math.sqrt(_dot(t0, t1, t2, t0, t1, t2))
-    b0, b1, b2 = b0 * w, b1 * w, b2 * w
-    w0 = 1.0 / _dot(m00, m01, m02, m00, m01, m02)
-    w1 = 1.0 / _dot(m10, m11, m12, m10, m11, m12)
-    p0, q0 = _dot(a0, a1, a2, m00, m01, m02), _dot(b0, b1, b2, m00, m01, m02)
-    p1, q1 = _dot(a0, a1, a2, m10, m11, m12), _dot(b0, b1, b2, m10, m11, m12)
-    A = p0 * p0 * w0 + p1 * p1 * w1
-    B = p0 * q0 * w0 + p1 * q1 * w1
-    C = q0 * q0 * w0 + q1 * q1 * w1
-    h = math.sqrt(0.25 * (A - C) * (A - C) + B * B)
-    g = -0.5 * abs(A - C) - h
-    ge = A >= C
-    u = B if ge else g
-    v = g if ge else B
-    u = 1.0 if (u == 0.0) & (v == 0.0) else u
-    return _project2(m00, m01, m02, m10, m11, m12,
-                     u * a0 + v * b0, u * a1 + v * b1, u * a2 + v * b2)
 
 
 @njit(**_SOA_INLINE)
@@ -496,7 +433,7 @@ def soa_l1(f0, f1, R, t, th, out_x, out_s, want, yy_e, x_e, yy_p, x_p):
         _soa_transpose_in(f0, f1, a, m, buf)
         for k in range(m):
             r = _soa_rays(R, buf, k)
-            c = _soa_corr_l1(r[0], r[1], r[2], r[3], r[4], r[5], t0, t1, t2)
+            c = correct_l1(r[0], r[1], r[2], r[3], r[4], r[5], t0, t1, t2)
             _soa_finish(k, r, c, t0, t1, t2, th, buf, st, pairs)
         _soa_transpose_out(a, m, buf, st, out_x, out_s, want, pairs, yy_e, x_e, yy_p, x_p)
 
@@ -512,7 +449,7 @@ def soa_linf(f0, f1, R, t, th, out_x, out_s, want, yy_e, x_e, yy_p, x_p):
         _soa_transpose_in(f0, f1, a, m, buf)
         for k in range(m):
             r = _soa_rays(R, buf, k)
-            c = _soa_corr_linf(r[0], r[1], r[2], r[3], r[4], r[5], t0, t1, t2)
+            c = correct_linf(r[0], r[1], r[2], r[3], r[4], r[5], t0, t1, t2)
             _soa_finish(k, r, c, t0, t1, t2, th, buf, st, pairs)
         _soa_transpose_out(a, m, buf, st, out_x, out_s, want, pairs, yy_e, x_e, yy_p, x_p)
 
@@ -528,7 +465,7 @@ def soa_l2(f0, f1, R, t, th, out_x, out_s, want, yy_e, x_e, yy_p, x_p):
         _soa_transpose_in(f0, f1, a, m, buf)
         for k in range(m):
             r = _soa_rays(R, buf, k)
-            c = _soa_corr_l2(r[0], r[1], r[2], r[3], r[4], r[5], t0, t1, t2)
+            c = correct_l2(r[0], r[1], r[2], r[3], r[4], r[5], t0, t1, t2)
             _soa_finish(k, r, c, t0, t1, t2, th, buf, st, pairs)
         _soa_transpose_out(a, m, buf, st, out_x, out_s, want, pairs, yy_e, x_e, yy_p, x_p)
 
@@ -581,68 +518,10 @@ SOA_KERNELS = {"midpoint": soa_midpoint, "l1": soa_l1, "l2": soa_l2, "linf": soa
 # correction again. The arctangent is our own, branch-free (selects only), so
 # that the loop vectorises; libm's atan2 does not.
 
-# atan(r) = r + r z P(z), z = r^2, on |r| <= tan(pi/8): Chebyshev fit of
-# degree 11 in z to the series, within 0.75 ulp there (see tests).
-_AT0, _AT1, _AT2, _AT3 = (-0.33333333333333337, 0.1999999999999962,
-                          -0.14285714285602316, 0.11111111096894549)
-_AT4, _AT5, _AT6, _AT7 = (-0.09090908242076301, 0.07692279451938118,
-                          -0.06666091989865791, 0.05874844570771875)
-_AT8, _AT9, _AT10, _AT11 = (-0.05198885247394893, 0.0440217132138834,
-                            -0.030614755924315073, 0.011798947457864303)
-_TAN_PI_8 = 0.41421356237309503
-# pi/4, pi/2 and pi as hi + lo: the offsets added to the reduced arctangent
-_PI4_HI, _PI4_LO = 0.7853981633974483, 3.061616997868383e-17
-_PI2_HI, _PI2_LO = 1.5707963267948966, 6.123233995736766e-17
-_PI_HI, _PI_LO = 3.141592653589793, 1.2246467991473532e-16
-# exact IEEE division and no reassociation: the offsets' order matters
+# exact IEEE division and no reassociation (see _geometry.atan2_pos)
 _ANG_FM = {"contract", "nsz"}
 _ANG = dict(parallel=True, cache=True, error_model="numpy", nogil=True, boundscheck=False,
             fastmath=_ANG_FM)
-
-
-@njit(inline="always", cache=True, error_model="numpy", boundscheck=False, fastmath=_ANG_FM)
-def atan2_pos(y, x):
-    """atan2(y, x) for y >= 0, within 3 ulp (numpy's within 1; the worst
-    case, 2.5 measured, is just above tan(pi/8), where the reduction rounds).
-
-    With b = max(y, |x|), s = min(y, |x|): atan(s/b), as atan((s-b)/(s+b))
-    + pi/4 where s/b > tan(pi/8), then pi/2 minus it where y > |x| and pi
-    minus that where x < 0; NaN in, NaN out."""
-    ax = abs(x)
-    sw = y > ax
-    big = y if sw else ax
-    small = ax if sw else y
-    red = small > _TAN_PI_8 * big
-    num = small - big if red else small
-    den = small + big if red else big
-    r = num / (den if den > 0.0 else 1.0)   # y = x = 0: 0, as numpy's
-    z = r * r
-    p = _AT11
-    p = p * z + _AT10
-    p = p * z + _AT9
-    p = p * z + _AT8
-    p = p * z + _AT7
-    p = p * z + _AT6
-    p = p * z + _AT5
-    p = p * z + _AT4
-    p = p * z + _AT3
-    p = p * z + _AT2
-    p = p * z + _AT1
-    p = p * z + _AT0
-    q = r + r * (z * p)
-    hi = _PI4_HI if red else 0.0
-    lo = _PI4_LO if red else 0.0
-    hi, lo, q = (_PI2_HI - hi if sw else hi), (_PI2_LO - lo if sw else lo), (-q if sw else q)
-    neg = x < 0.0
-    hi, lo, q = (_PI_HI - hi if neg else hi), (_PI_LO - lo if neg else lo), (-q if neg else q)
-    a = hi + (q + lo)
-    return a if (x == x) & (y == y) else _NAN
-
-
-@njit(inline="always", cache=True, error_model="numpy", boundscheck=False, fastmath=_ANG_FM)
-def _angle_between(a0, a1, a2, b0, b1, b2):
-    c0, c1, c2 = _cross(a0, a1, a2, b0, b1, b2)
-    return atan2_pos(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), _dot(a0, a1, a2, b0, b1, b2))
 
 
 @njit(inline="always", cache=True, error_model="numpy", boundscheck=False, fastmath=_ANG_FM)
@@ -684,9 +563,9 @@ def soa_angles(f0, f1, R, t, X, errors, parallax):
             m2 = r20 * y0 + r21 * y1 + r22 * y2
             x0, x1, x2 = buf[6, k], buf[7, k], buf[8, k]
             d0, d1, d2 = x0 - t0, x1 - t1, x2 - t2
-            o0[k] = _angle_between(m0, m1, m2, d0, d1, d2)
-            o1[k] = _angle_between(buf[3, k], buf[4, k], buf[5, k], x0, x1, x2)
-            o2[k] = _angle_between(d0, d1, d2, x0, x1, x2)
+            o0[k] = angle_between(m0, m1, m2, d0, d1, d2)
+            o1[k] = angle_between(buf[3, k], buf[4, k], buf[5, k], x0, x1, x2)
+            o2[k] = angle_between(d0, d1, d2, x0, x1, x2)
         for k in range(m):
             E[2 * (a + k)] = o0[k]
             E[2 * (a + k) + 1] = o1[k]

@@ -203,9 +203,10 @@ def synthetic_clouds(points_per_cloud, seed=0):
                 yield config, d, sigma, Problems(p["u0"], p["u1"], synthetic.K, *p["poses"], X=p["X"])
 
 
-def speed(P: Problems, repeats=3):
+def speed(P: Problems, repeats=3, cancelled=None):
     """Points per second of every method on the same problems, one thread,
     best of `repeats` interleaved rounds (drift hits every method alike)."""
+    from .control import checkpoint
     import numba
     threads = numba.get_num_threads()
     numba.set_num_threads(1)
@@ -215,6 +216,7 @@ def speed(P: Problems, repeats=3):
             points(Problems(P.u0[:8], P.u1[:8], np.stack(P.Ks), *P.poses), m)  # load the kernels
         for _ in range(repeats):
             for m in METHODS:
+                checkpoint(cancelled)
                 t = time.perf_counter()
                 points(P, m)
                 best[m] = min(best[m], time.perf_counter() - t)
@@ -270,151 +272,3 @@ def fountain_problems(root, a=4, b=5, max_features=8192):
     tol = 2.0 / K[0, 0]
     i0, i1, _ = epipolar_match(f[0], f[1], xy[0][1], xy[1][1], R, t, tol)
     return [(f"fountain_{a:02d}{b:02d}", Problems(xy[0][0][i0], xy[1][0][i1], K, p0, p1))]
-
-
-# --- the command ------------------------------------------------------------
-
-def run_evaluate(output, quick=False, realdata=None, overwrite=False, progress=None, seed=0):
-    """Write evaluation.json, table2.md, table3.md and fig5.png into `output`."""
-    from . import export
-    export.check_target(output, overwrite)
-    per_cloud = 850 if quick else 2500
-    clouds = list(synthetic_clouds(per_cloud, seed))
-    tally = Tally()
-    rel3d = {m: [] for m in METHODS}
-    parallax = []
-    t0 = time.perf_counter()
-    for config, d, sigma, P in (progress(clouds) if progress else clouds):
-        pts = evaluate_problems(P, tally, tag=f"{config} d={d:g} sigma={sigma:g}")
-        centre = 0.5 * sum(-R.T @ t for R, t in P.poses)
-        scale = np.linalg.norm(P.X - centre, axis=1)
-        for m in METHODS:
-            rel3d[m].append(np.linalg.norm(pts[m] - P.X, axis=1) / scale)
-        r0, r1 = P.f0 @ P.poses[0][0], P.f1 @ P.poses[1][0]   # observed rays, world frame
-        parallax.append(np.arctan2(np.linalg.norm(np.cross(r0, r1), axis=1), (r0 * r1).sum(1)))
-    t_syn = time.perf_counter() - t0
-    rel3d = {m: np.concatenate(v) for m, v in rel3d.items()}
-    parallax = np.concatenate(parallax)
-
-    real = {}
-    if realdata is not None and Path(realdata).is_dir():
-        sets = []
-        merton = Path(realdata) / "oxford_merton_college_I"
-        if merton.is_dir():
-            sets += merton_problems(merton)
-        fountain = Path(realdata) / "strecha_fountain-P11"
-        if fountain.is_dir():
-            sets += fountain_problems(fountain)
-        for name, P in sets:
-            tr = Tally()
-            evaluate_problems(P, tr, tag=name)
-            real[name] = {"problems": tr.n, "optimality": tr.percent(),
-                          "not_lowest_in_own_criterion": {m: len(v) for m, v in tr.misses.items()}}
-
-    # speed on one cloud of every configuration, 200 k points
-    rng = np.random.default_rng(seed + 1)
-    n_speed = 100_000 if quick else 400_000
-    sp = [synthetic.paper_problem(c, n_speed // 3, 4.0, 1.0, rng) for c in synthetic.CONFIGS]
-    P = Problems(np.concatenate([p["u0"] for p in sp]), np.concatenate([p["u1"] for p in sp]), synthetic.K,
-                 *sp[0]["poses"])
-    speeds = speed(P)
-
-    keep = parallax >= np.percentile(parallax, 5)
-    result = {
-        "problems": tally.n,
-        "protocol": {"points_per_cloud": per_cloud, "distances": DISTANCES, "sigmas_px": SIGMAS,
-                     "configs": list(synthetic.CONFIGS), "image": [synthetic.SIZE, synthetic.SIZE],
-                     "focal_px": synthetic.F, "pose_jitter": 0.01, "seed": seed},
-        "methods": list(METHODS),
-        "tie_relative": TIE,
-        "optimality": tally.percent(),
-        "not_lowest_in_own_criterion": {m: v[:50] for m, v in tally.misses.items()},
-        "speed": speeds,
-        "relative_speed": {m: s / speeds["midpoint"] for m, s in speeds.items()},
-        "paper": {"speed": PAPER_SPEED,
-                  "relative_speed": {m: s / PAPER_SPEED["midpoint"] for m, s in PAPER_SPEED.items()},
-                  "table2": PAPER_TABLE2},
-        "accuracy": {m: {"median_rel_3d_error": float(np.nanmedian(v)),
-                         "median_rel_3d_error_after_discarding_5pct_lowest_parallax":
-                             float(np.nanmedian(v[keep]))} for m, v in rel3d.items()},
-        "real": real,
-        "timing_s": {"synthetic": t_syn},
-    }
-    with export.atomic_dir(output, overwrite) as tmp:
-        (tmp / "evaluation.json").write_text(json.dumps(result, indent=2) + "\n")
-        (tmp / "table2.md").write_text(table2_md(result))
-        (tmp / "table3.md").write_text(table3_md(result))
-        fig5(tmp / "fig5.png", rel3d, keep)
-    return result
-
-
-LABELS = {"theta_l1": "θ0 + θ1", "theta_l2": "θ0² + θ1²", "sin2_l2": "sin²θ0 + sin²θ1",
-          "theta_linf": "max(θ0, θ1)", "pixel_l1": "d0 + d1", "pixel_l2": "d0² + d1²",
-          "pixel_linf": "max(d0, d1)"}
-
-
-def table2_md(r):
-    head = "| criterion | " + " | ".join(METHODS) + " |\n|---|" + "---|" * len(METHODS) + "\n"
-
-    def rows(opt):
-        return "".join(f"| {LABELS[c]} | " + " | ".join(_pct(opt[c][m]) for m in METHODS) + " |\n"
-                       for c in CRITERIA)
-    out = (f"# Table 2: percentage of problems on which each method is lowest\n\n"
-           f"Synthetic protocol of Sec. 9, {r['problems']:,} problems; ties within "
-           f"{r['tie_relative']:g} relative count for every tied method, so rows can sum "
-           f"past 100%. θ: angular error of each ray to the returned point, d: pixel error.\n\n"
-           + head + rows(r["optimality"]))
-    for name, d in r["real"].items():
-        out += f"\n## {name} ({d['problems']:,} problems)\n\n" + head + rows(d["optimality"])
-    out += ("\nPaper (all datasets): θ0+θ1: L1 ang 100%; θ0²+θ1²: L2 ang 99.9999%; "
-            "sin²: L2 ang 100%; max θ: L∞ ang 100%; d0+d1: HS L1 70.84%, L1 ang 29.16%; "
-            "d0²+d1²: HS L2 23.14%, Lindstrom 76.86%.\n")
-    return out
-
-
-def _pct(v):
-    return "-" if v == 0 else (f"{v:.4f}%" if v < 99.99 or v == 100 else f"{v:.6f}%")
-
-
-def table3_md(r):
-    out = ("# Table 3: speed (points per second, one thread, same points)\n\n"
-           "| method | points/s | relative to midpoint | paper points/s | paper relative |\n"
-           "|---|---|---|---|---|\n")
-    for m in METHODS:
-        s, rel = r["speed"][m], r["relative_speed"][m]
-        ps = r["paper"]["speed"].get(m)
-        pr = r["paper"]["relative_speed"].get(m)
-        out += (f"| {m} | {_si(s)} | {rel:.3f} | {_si(ps) if ps else '-'} | "
-                f"{f'{pr:.3f}' if pr else '-'} |\n")
-    out += ("\nEvery method from pixels and world poses to world points, best of 3 interleaved "
-            "rounds. Ours and midpoint: angtri.triangulate_world (numba kernels, discard rules off; "
-            "the world-frame conversion costs about as much as the midpoint kernel itself, which is "
-            "why midpoint leads by less than in the paper); dlt: cv2.triangulatePoints; hs_l2: "
-            "cv2.correctMatches + intersection; lindstrom: numpy niter2 + intersection. `make bench` "
-            "times the bare kernels. Paper: C++ on an i7-4810MQ (lindstrom: 2 iterations).\n")
-    return out
-
-
-def _si(v):
-    return f"{v / 1e6:.2f} M" if v >= 1e6 else f"{v / 1e3:.0f} K"
-
-
-def fig5(path, rel3d, keep):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
-    bins = np.logspace(-6, 1, 80)
-    for ax, sel, title in ((axes[0], slice(None), "all points"),
-                           (axes[1], keep, "after discarding the 5% with the lowest parallax")):
-        for m in METHODS:
-            v = rel3d[m][sel]
-            ax.hist(np.clip(v[np.isfinite(v)], bins[0], bins[-1]), bins=bins, histtype="step", label=m)
-        ax.set_xscale("log")
-        ax.set_title(f"3D error relative to distance: {title}")
-        ax.set_ylabel("points")
-    axes[1].set_xlabel("|X - X_true| / |X_true - baseline centre|")
-    axes[0].legend(ncol=4, fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)

@@ -12,12 +12,13 @@ Output folders are guarded so that nothing of a user's is ever deleted:
 import json
 import os
 import shutil
-import signal
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+
+from .control import checkpoint
 
 MARKER = ".angtri-output"
 
@@ -142,20 +143,10 @@ def _umask():
 
 
 @contextmanager
-def _signals_deferred():
-    """SIGINT and SIGTERM wait while the output is renamed into place."""
-    sigs = {signal.SIGINT, signal.SIGTERM}
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
-@contextmanager
-def atomic_dir(target, overwrite=False, inputs=()):
+def atomic_dir(target, overwrite=False, inputs=(), cancelled=None):
     """Yield a fresh temporary folder beside `target`; on success it becomes
-    `target` (marked as angtri's) in one rename, on any error or signal it is
+    `target` (marked as angtri's) in one rename, on any error (or
+    `cancelled()` true just before the rename: `control.Cancelled`) it is
     removed and `target` is left as it was. See the module docstring for
     what is refused."""
     check_target(target, overwrite, inputs)
@@ -170,15 +161,15 @@ def atomic_dir(target, overwrite=False, inputs=()):
         yield tmp
         wrote = sorted(e.name for e in tmp.iterdir())
         (tmp / MARKER).write_text(json.dumps({"wrote": wrote}) + "\n")
-        with _signals_deferred():
-            check_target(target, overwrite, inputs)  # nothing changed meanwhile
-            if real.is_dir() and any(real.iterdir()):
-                old = Path(tempfile.mkdtemp(prefix=f".{real.name}.old-", dir=real.parent))
-                real.rename(old / "x")
-                tmp.rename(real)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, real)
+        checkpoint(cancelled)
+        check_target(target, overwrite, inputs)  # nothing changed meanwhile
+        if real.is_dir() and any(real.iterdir()):
+            old = Path(tempfile.mkdtemp(prefix=f".{real.name}.old-", dir=real.parent))
+            real.rename(old / "x")
+            tmp.rename(real)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, real)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from .cameras import cam_rays, project
+from .cameras import cam_rays, pixel_angle, project
 
 FEATURES = ("sift", "orb", "akaze", "brisk")
 MATCHERS = ("verified", "fast")
@@ -53,13 +53,12 @@ class Features:
     centre of the top-left pixel is (0.5, 0.5)); desc (N, D) uint8 (RootSIFT
     scaled to 0..255 as COLMAP stores it, or the bits of a binary
     descriptor); angle (N,) radians (image axes, y down; NaN when the
-    detector has none); scale (N,) keypoint diameter in pixels; gray (H, W)
-    uint8, for the dense check; binary: Hamming-type descriptor."""
+    detector has none); scale (N,) keypoint diameter in pixels; binary:
+    Hamming-type descriptor; upsampled: detected on the image upsampled x2."""
     xy: np.ndarray
     desc: np.ndarray
     angle: np.ndarray
     scale: np.ndarray
-    gray: np.ndarray
     binary: bool = False
     upsampled: bool = False
 
@@ -97,7 +96,7 @@ def features(img, kind="sift", max_features=None, upsample=None) -> Features:
     binary = kind != "sift"
     if desc is None or not kps:
         return Features(np.empty((0, 2)), np.empty((0, 256 if binary else 128), np.uint8),
-                        np.empty(0), np.empty(0), gray, binary, upsample)
+                        np.empty(0), np.empty(0), binary, upsample)
     if len(kps) > max_features:  # detectors without a feature budget
         keep = np.argsort([-k.response for k in kps], kind="stable")[:max_features]
         kps, desc = [kps[i] for i in keep], desc[keep]
@@ -112,7 +111,7 @@ def features(img, kind="sift", max_features=None, upsample=None) -> Features:
         d = desc.astype(np.float32)
         d = np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-12))
         desc = np.minimum(np.round(512 * d), 255).astype(np.uint8)
-    return Features(xy, np.ascontiguousarray(desc), angle, scale, gray, binary, upsample)
+    return Features(xy, np.ascontiguousarray(desc), angle, scale, binary, upsample)
 
 
 # --- stage 1-2: candidates along the epipolar planes, mutual best ------------------
@@ -253,13 +252,6 @@ def epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.7, binary=False):
     i1 = b0[i0]
     mutual = (b1[i1] == i0) & p1[i1]
     return i0[mutual], i1[mutual], n0
-
-
-def pixel_angle(cam):
-    """Angle (radians) one pixel spans at the image centre."""
-    c = np.array([[cam.width / 2, cam.height / 2], [cam.width / 2 + 1, cam.height / 2]])
-    r = cam_rays(cam, c)
-    return float(np.arctan2(np.linalg.norm(np.cross(r[0], r[1])), r[0] @ r[1]))
 
 
 # --- stage 4-6: verification through the local plane ---------------------------------
@@ -449,13 +441,14 @@ def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, margin):
     return ok
 
 
-def dense_check(f0, f1, xy0, xy1, J, e0, e1, radius=4, reach=8, tol_px=1.0, margin=0.5):
-    """Left-right dense check of `_dense_check`, image 0 -> 1 and back, at
-    the resolution SIFT ran at (images it upsampled are upsampled here too,
-    the window and the search range then in those pixels)."""
-    g0 = np.ascontiguousarray(f0.gray, dtype=np.float32)
-    g1 = np.ascontiguousarray(f1.gray, dtype=np.float32)
-    if f0.upsampled and f1.upsampled:
+def dense_check(gray0, gray1, upsampled, xy0, xy1, J, e0, e1, radius=4, reach=8, tol_px=1.0, margin=0.5):
+    """Left-right dense check of `_dense_check` of the gray images, 0 -> 1
+    and back, at the resolution SIFT ran at (with `upsampled`, both
+    upsampled x2 here too, the window and the search range then in those
+    pixels)."""
+    g0 = np.ascontiguousarray(gray0, dtype=np.float32)
+    g1 = np.ascontiguousarray(gray1, dtype=np.float32)
+    if upsampled:
         import cv2
         g0 = cv2.resize(g0, (2 * g0.shape[1], 2 * g0.shape[0]), interpolation=cv2.INTER_LINEAR)
         g1 = cv2.resize(g1, (2 * g1.shape[1], 2 * g1.shape[0]), interpolation=cv2.INTER_LINEAR)
@@ -508,11 +501,19 @@ class PairMatches:
     discarded: dict = field(default_factory=dict)
 
 
-def match(f0: Features, f1: Features, cam0, cam1, R, t, method="l1", max_error=math.radians(2.0),
-          min_parallax=math.radians(1.5), epipolar_px=2.0, ratio=None, matcher="verified",
-          max_px=1.0) -> PairMatches:
+def gray(img):
+    """The gray uint8 image the dense check compares (of a BGR or gray image)."""
+    import cv2
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+
+
+def match(f0: Features, f1: Features, cam0, cam1, R, t, *, gray0=None, gray1=None, method="l1",
+          max_error=math.radians(2.0), min_parallax=math.radians(1.5), epipolar_px=2.0, ratio=None,
+          matcher="verified", max_px=1.0) -> PairMatches:
     """Match two images' features with their known cameras and pose (x1 = R
     x0 + t) and triangulate; see the module docstring for the stages.
+    gray0, gray1: the images' gray uint8 pixels (`gray`), for the verified
+    matcher's dense check.
     ratio: Lowe's ratio against the second-best candidate; default none
     (1.0) with "verified", whose later stages judge ambiguity by geometry
     and appearance (on the nine Middlebury scenes a ratio of 0.9 there cost
@@ -555,7 +556,10 @@ def match(f0: Features, f1: Features, cam0, cam1, R, t, method="l1", max_error=m
         keep[k] = False
         keep[k[g]] = True
         stages["distinct"] = int(keep.sum())
-        dense = dense_check(f0, f1, f0.xy[i0[k[g]]], f1.xy[i1[k[g]]], J[g], e0[g], e1[g])
+        if gray0 is None or gray1 is None:
+            raise ValueError('matcher="verified" needs the gray images (gray0, gray1)')
+        dense = dense_check(gray0, gray1, f0.upsampled and f1.upsampled, f0.xy[i0[k[g]]], f1.xy[i1[k[g]]],
+                            J[g], e0[g], e1[g])
         keep[k[g[~dense]]] = False
         stages["dense"] = int(keep.sum())
         k3 = np.flatnonzero(keep)

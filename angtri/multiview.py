@@ -1,21 +1,22 @@
-"""`angtri triangulate`: a sparse model from posed images, any camera model.
+"""Many posed images: which pairs to match, features and matches over a scene, tracks from matches.
 
-Features once per image (`matching.features`), pose-guided matching per pair
-(`matching.match`), tracks by union of the matches (never two keypoints of one
-image in a track), then the track machinery of `retriangulate` (pairwise
-hypotheses, discard rules, scoring, refinement).
+`select_pairs` chooses pairs from the poses alone (any camera model);
+`extract` and `match_pairs` run `matching` over a scene with features and
+matches kept on disk (`io.h5`, hloc's layout) and images loaded per pair
+through a small cache; `build_tracks` joins the matches into tracks (never
+two keypoints of one image in a track).
 """
 import itertools
-import math
-import time
-from dataclasses import dataclass, field
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 from numba import njit
 
-from . import colmap, export, report
-from .colmap import ModelError
+from . import matching
+from .cameras import cam_rays, project
+from .control import Stage
+from .io.colmap import ModelError
 
 ALL_PAIRS_UP_TO = 20      # images: every pair is matched up to this many
 PAIRS_PER_IMAGE = 20      # beyond it, each image's best-overlapping partners
@@ -28,7 +29,6 @@ def view_overlap(cams, poses, grid=(16, 12), depths=(1, 2, 4, 8, 16, 32, 64)):
     symmetric: the sample points lie along a grid of pixel rays (any camera
     model) at depths of multiples of the median distance between a camera
     and its nearest neighbour."""
-    from .cameras import cam_rays, project
     n = len(cams)
     C = np.array([-R.T @ t for R, t in poses])
     dist = np.linalg.norm(C[:, None] - C[None], axis=2) + np.diag(np.full(n, np.inf))
@@ -52,8 +52,10 @@ def view_overlap(cams, poses, grid=(16, 12), depths=(1, 2, 4, 8, 16, 32, 64)):
     return (seen + seen.T) / 2
 
 
-def select_pairs(cams, poses):
-    """Index pairs (a < b) to match, and how they were chosen."""
+def select_pairs(scene):
+    """Image row pairs (a < b) to match, chosen from the poses, and how."""
+    cams = [scene.camera(k) for k in range(scene.num_images)]
+    poses = [scene.pose(k) for k in range(scene.num_images)]
     n = len(cams)
     if n <= ALL_PAIRS_UP_TO:
         return list(itertools.combinations(range(n), 2)), f"all {n * (n - 1) // 2} pairs"
@@ -67,7 +69,8 @@ def select_pairs(cams, poses):
 
 
 def read_pairs(path, names):
-    """Index pairs from an hloc-style file (`name0 name1` per line)."""
+    """(name0, name1) pairs of an hloc-style file (`name0 name1` per line),
+    each name one of `names`."""
     index = {nm: i for i, nm in enumerate(names)}
     out = set()
     try:
@@ -88,7 +91,7 @@ def read_pairs(path, names):
             out.add((min(a, b), max(a, b)))
     if not out:
         raise ModelError(f"{path}: no pairs")
-    return sorted(out)
+    return [(names[a], names[b]) for a, b in sorted(out)]
 
 
 # --- tracks from pairwise matches -----------------------------------------------------
@@ -177,300 +180,88 @@ def _roots(parent):
     return out
 
 
-# --- the command ---------------------------------------------------------------------
+# --- features and matches over a scene -----------------------------------------------------
 
-@dataclass
-class Triangulated:
-    """`triangulate_images` result: kept tracks (K), world frame.
+class ImageCache:
+    """The gray images of a scene's rows, loaded on demand (`images.load`:
+    checked against each camera), the `size` most recent kept."""
 
-    points (K, 3); tracks: ptr (K+1,), image_ids (M,), keypoints (M,) of
-    each kept track's inlier observations; mean_error (K,) radians;
-    parallax (K,); n_inliers (K,); features {image_id: matching.Features};
-    stages: matches per stage summed over the pairs; the full
-    `tracks.TrackResult` and `cameras.Observations` for detail."""
-    points: np.ndarray
-    ptr: np.ndarray
-    image_ids: np.ndarray
-    keypoints: np.ndarray
-    mean_error: np.ndarray
-    parallax: np.ndarray
-    n_inliers: np.ndarray
-    features: dict
-    stages: dict
-    result: object
-    observations: object
-    kept: np.ndarray
-    pairs: list = field(default_factory=list)
-    refused: int = 0
-    timing_s: dict = field(default_factory=dict)
+    def __init__(self, scene, paths, size=8):
+        self.scene, self.paths, self.size, self.items = scene, paths, size, OrderedDict()
+
+    def bgr(self, row):
+        from .images import load
+        return load(self.paths[row], self.scene.camera(row))
+
+    def gray(self, row):
+        if row in self.items:
+            self.items.move_to_end(row)
+            return self.items[row]
+        g = matching.gray(self.bgr(row))
+        self.items[row] = g
+        if len(self.items) > self.size:
+            self.items.popitem(last=False)
+        return g
 
 
-def _items(progress, desc, seq):
-    return progress(desc, seq) if progress else seq
+def extract(scene, images: ImageCache, store, *, features="sift", max_features=None, progress=None,
+            cancelled=None):
+    """Features of every image row of `scene` into `store` (an
+    `io.h5.FeatureStore`), those it already holds skipped. Returns the
+    number of keypoints per row."""
+    stage = Stage(progress, cancelled, "features", scene.num_images)
+    n = []
+    for row, name in enumerate(scene.names):
+        if name not in store:
+            img = images.bgr(row)
+            store.put(name, matching.features(img, features, max_features), (img.shape[1], img.shape[0]))
+        n.append(store.count(name))
+        stage.step()
+    store.flush()
+    return n
 
 
-def triangulate_images(rec, images, pairs=None, method="l1", max_error=math.radians(2.0),
-                       min_parallax=math.radians(1.5), min_track_length=2, **options) -> Triangulated:
-    """Match and triangulate the posed images of a `pycolmap.Reconstruction`
-    (its points3D are ignored): the Python form of `angtri triangulate`.
+def match_pairs(scene, pairs, images: ImageCache, features, store, *, method, max_error, min_parallax,
+                epipolar_px, ratio, matcher, progress=None, cancelled=None, cache_size=16):
+    """Match the image row pairs `pairs` with their known relative poses
+    (`matching.match`) into `store` (an `io.h5.MatchStore`), those it
+    already holds skipped. features: an `io.h5.FeatureStore`. Returns
+    ([(a, i0, b, i1, error)] per pair with matches, {stage: matches summed
+    over the pairs})."""
+    stage = Stage(progress, cancelled, "matching", len(pairs))
+    feats = OrderedDict()
 
-    images: the image folder (COLMAP names under it) or a callable
-    image_id -> BGR uint8 image; pairs: None (chosen as the command does) or
-    (name0, name1) pairs; angles in radians. options: features,
-    max_features, epipolar_px, ratio, matcher, max_pairs, refine, progress.
-    """
-    ids = _posed_images(rec, "the reconstruction")
-    if not callable(images):
-        paths = _check_images(rec, ids, images)
-        cams = {i: rec.cameras[rec.images[i].camera_id] for i in ids}
-        images = lambda i: _load(paths[i], cams[i])  # noqa: E731
-    names = [rec.images[i].name for i in ids]
-    if pairs is None:
-        from .cameras import pose_arrays
-        idx, _ = select_pairs([rec.cameras[rec.images[i].camera_id] for i in ids],
-                              [pose_arrays(rec.images[i].cam_from_world()) for i in ids])
-    else:
-        pos = {n: k for k, n in enumerate(names)}
-        unknown = [n for pr in pairs for n in pr if n not in pos]
-        if unknown:
-            raise ModelError(f"{unknown[0]!r} is not a posed image of the reconstruction")
-        idx = sorted({(min(pos[a], pos[b]), max(pos[a], pos[b])) for a, b in pairs if a != b})
-    return _triangulate(rec, images, ids, idx, method, max_error, min_parallax, min_track_length, **options)
+    def feature(row):
+        if row in feats:
+            feats.move_to_end(row)
+            return feats[row]
+        f = feats[row] = features.get(scene.names[row])
+        if len(feats) > cache_size:
+            feats.popitem(last=False)
+        return f
 
-
-def _triangulate(rec, images, image_ids, pairs, method="l1", max_error=math.radians(2.0),
-                 min_parallax=math.radians(1.5), min_track_length=2, features="sift",
-                 max_features=None, epipolar_px=2.0, ratio=None, matcher="verified",
-                 max_pairs=10, refine="angular", progress=None) -> Triangulated:
-    """Features, matches, tracks and points for the posed images `image_ids`
-    of `rec` (BGR images from `images`, a callable). pairs: index pairs into
-    image_ids. `progress(desc, iterable)` wraps long loops."""
-    from . import matching
-    from .cameras import observations, pose_arrays
-    from .tracks import retriangulate_tracks
-    timing = {}
-    t0 = time.perf_counter()
-    cams = [rec.cameras[rec.images[i].camera_id] for i in image_ids]
-    poses = [pose_arrays(rec.images[i].cam_from_world()) for i in image_ids]
-    feats = {}
-    for iid in _items(progress, "features", list(image_ids)):
-        feats[iid] = matching.features(images(iid), features, max_features)
-    timing["features"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
     found, stages = [], {}
-    for a, b in _items(progress, "matching", pairs):
-        (Ra, ta), (Rb, tb) = poses[a], poses[b]
-        R = Rb @ Ra.T
-        t = tb - R @ ta
-        if not np.linalg.norm((-Ra.T @ ta) - (-Rb.T @ tb)) > 0:
-            continue   # one centre: nothing to triangulate
-        m = matching.match(feats[image_ids[a]], feats[image_ids[b]], cams[a], cams[b], R, t, method,
-                           max_error, min_parallax, epipolar_px, ratio, matcher)
-        for k, v in m.stages.items():
-            if k != "keypoints":
-                stages[k] = stages.get(k, 0) + int(v)
-        if len(m.i0):
-            found.append((a, m.i0, b, m.i1, m.result.errors.sum(1)))
-    timing["match"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    n_kp = [len(feats[i]) for i in image_ids]
-    ptr, img, kp, refused = build_tracks(n_kp, found)
-    ids = np.asarray(image_ids, np.int64)
-    all_xy = np.concatenate([feats[i].xy for i in image_ids] + [np.empty((0, 2))])
-    first = np.concatenate([[0], np.cumsum(n_kp)]).astype(np.int64)
-    xy = all_xy[first[img] + kp]
-    T = len(ptr) - 1
-    arrays = dict(point_ids=np.arange(1, T + 1, dtype=np.uint64), xyz=np.full((T, 3), np.nan),
-                  rgb=np.zeros((T, 3), np.uint8), ptr=ptr, image_ids=ids[img],
-                  point2D_idx=kp.astype(np.int64), xy=xy.reshape(-1, 2))
-    timing["tracks"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    obs = observations(rec, arrays)
-    res = retriangulate_tracks(obs, method, max_error, min_parallax, max_pairs, refine,
-                               cameras=rec.cameras)
-    row_track = obs.row_track
-    n_in = np.bincount(row_track, res.inlier, minlength=T)
-    kept = res.kept & (n_in >= max(2, int(min_track_length)))
-    rows = kept[row_track] & res.inlier
-    err_sum = np.bincount(row_track, np.where(rows, res.errors, 0.0), minlength=T)
-    k = np.flatnonzero(kept)
-    kptr = np.concatenate([[0], np.cumsum(n_in[k])]).astype(np.int64)
-    timing["triangulate"] = time.perf_counter() - t0
-    return Triangulated(res.points[k], kptr, obs.image_ids[rows], obs.point2D_idx[rows],
-                        err_sum[k] / np.maximum(n_in[k], 1), res.parallax[k], n_in[k], feats, stages,
-                        res, obs, kept, list(pairs), refused, timing)
-
-
-def _posed_images(rec, model_dir):
-    ids = [i for i in sorted(rec.images) if rec.images[i].has_pose]
-    if len(ids) < 2:
-        raise ModelError(f"{model_dir}: {len(ids)} posed image(s); triangulation needs at least two")
-    return ids
-
-
-def _check_images(rec, ids, images):
-    """{image_id: path}, or ModelError naming the images not found or of no
-    image format OpenCV reads (decoding and sizes are checked as each
-    image is loaded, before anything is written)."""
-    import cv2
-    images = Path(images)
-    if not images.is_dir():
-        raise ModelError(f"{images}: no such image folder")
-    paths, missing = {}, []
-    for i in ids:
-        p = images / rec.images[i].name
-        if p.is_file():
-            paths[i] = p
-        else:
-            missing.append(rec.images[i].name)
-    if missing:
-        raise ModelError(f"{images}: {len(missing)} of the model's {len(ids)} posed images not found "
-                         f"({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''})")
-    for p in paths.values():
-        if not cv2.haveImageReader(str(p)):
-            raise ModelError(f"{p}: not a readable image")
-    return paths
-
-
-def _load(path, cam):
-    from .imageio import read_bgr
-    img = read_bgr(path)
-    if img is None:
-        raise ModelError(f"{path}: not a readable image")
-    if img.shape[:2] != (cam.height, cam.width):
-        raise ModelError(f"{path}: image is {img.shape[1]}x{img.shape[0]} but its camera is "
-                         f"{cam.width}x{cam.height}")
-    return img
-
-
-def run_triangulate(model_dir, images, output, pairs=None, method="l1", max_error_deg=2.0,
-                    min_parallax_deg=1.5, min_track_length=2, features="sift", max_features=None,
-                    epipolar_px=2.0, ratio=None, matcher="verified", max_pairs=10, refine="angular",
-                    overwrite=False, progress=None):
-    """Read MODEL_DIR's cameras and poses, match the images under `images`,
-    triangulate, and write sparse/, points.ply, report.json and report.html
-    into `output` (all or nothing). Returns the report dict."""
-    from .pipeline import cloud_views, colours_from_images, per_image_rows
-    from .tracks import refine_mode
-    refine = refine_mode(refine)
-    t_start = time.perf_counter()
-    step = (lambda s, seq=None: seq) if progress is None else progress
-    inputs = (model_dir, images, pairs)
-    export.check_target(output, overwrite, inputs)
-    step("reading model")
-    rec, arrays = colmap.read_model(model_dir, need_points=False, with_arrays=True)
-    files = arrays["files"]   # parsed once, by read_model
-    ids = _posed_images(rec, model_dir)
-    paths = _check_images(rec, ids, images)
-    names = [rec.images[i].name for i in ids]
-    cams = [rec.cameras[rec.images[i].camera_id] for i in ids]
-    if pairs is not None:
-        pair_idx, how = read_pairs(pairs, names), f"from {pairs}"
-        how = f"{len(pair_idx)} pairs {how}"
-    else:
-        from .cameras import pose_arrays
-        pair_idx, how = select_pairs(cams, [pose_arrays(rec.images[i].cam_from_world()) for i in ids])
-    cam_of = dict(zip(ids, cams))
-    rad = lambda d: None if d is None else math.radians(d)  # noqa: E731
-    res = _triangulate(rec, lambda i: _load(paths[i], cam_of[i]), ids, pair_idx, method,
-                       rad(max_error_deg), rad(min_parallax_deg), min_track_length, features,
-                       max_features, epipolar_px, ratio, matcher, max_pairs, refine,
-                       progress)
-    timing = dict(res.timing_s)
-    if not len(res.points):
-        raise ModelError(f"no point survived: {sum(len(f) for f in res.features.values())} keypoints, "
-                         f"{res.stages.get('depth_support', res.stages.get('mutual', 0))} matches over "
-                         f"{len(pair_idx)} pairs (wrong poses or cameras?)")
-
-    t0 = time.perf_counter()
-    step("writing outputs")
-    obs, tr = res.observations, res.result
-    from .cameras import reprojection_errors
-    rep_err = reprojection_errors(rec, obs, np.nan_to_num(tr.points))
-    rows = res.kept[obs.row_track] & tr.inlier
-    T = len(res.kept)
-    n_in = np.bincount(obs.row_track, rows, minlength=T)
-    rep_mean = np.bincount(obs.row_track, np.where(rows, rep_err, 0.0), minlength=T) / np.maximum(n_in, 1)
-    colours, unreadable = colours_from_images(rec, obs, rows, paths, np.full((T, 3), 128, np.uint8))
-    k = np.flatnonzero(res.kept)
-    new_id = np.zeros(T, np.uint64)
-    new_id[k] = np.arange(1, len(k) + 1, dtype=np.uint64)
-    points2D = {}
-    for iid in files["images"]:
-        if iid in res.features:
-            xy = res.features[iid].xy
-            p3d = np.full(len(xy), colmap.INVALID_POINT3D, np.uint64)
-            sel = rows & (obs.image_ids == iid)
-            p3d[obs.point2D_idx[sel]] = new_id[obs.row_track[sel]]
-            points2D[iid] = (xy, p3d)
-        else:
-            points2D[iid] = (np.empty((0, 2)), np.empty(0, np.uint64))
-    el = np.column_stack([res.image_ids, res.keypoints]).astype(np.uint32)
-    points3D = (new_id[k], res.points, colours[k], rep_mean[k], res.ptr, el)
-    lengths = np.diff(res.ptr)
-    all_lengths = obs.track_lengths
-    options = {"model": str(model_dir), "images": str(images), "pairs": None if pairs is None else str(pairs),
-               "method": method, "max_error_deg": max_error_deg, "min_parallax_deg": min_parallax_deg,
-               "min_track_length": min_track_length, "features": features, "max_features": max_features,
-               "epipolar_px": epipolar_px, "ratio": ratio, "matcher": matcher, "max_pairs": max_pairs,
-               "refine": refine}
-    rep = {
-        "method": method,
-        "run": report.run_info(options),
-        "options": options,
-        "model": {"images": len(files["images"]), "posed_images": len(ids), "cameras": len(files["cameras"]),
-                  "camera_models": sorted({c.model_name for c in cams})},
-        "keypoints_per_image": {rec.images[i].name: len(res.features[i]) for i in ids},
-        "pairs": {"matched": len(pair_idx), "chosen": how},
-        "matches_by_stage": res.stages,
-        "tracks": {"built": int(T), "refused_joins": res.refused,
-                   "by_length_built": {int(v): int(c) for v, c in zip(*np.unique(all_lengths, return_counts=True))},
-                   "by_length_kept": {int(v): int(c) for v, c in zip(*np.unique(lengths, return_counts=True))}},
-        "counts": {"tracks": int(T), "kept": int(len(k)),
-                   "discarded": {**report.discarded(tr.reasons[~tr.kept]),
-                                 **({"short_after_inliers": int((tr.kept & ~res.kept).sum())}
-                                    if (tr.kept & ~res.kept).any() else {})},
-                   "observations": int(len(res.image_ids))},
-        "angular_error_deg": report.stats(np.degrees(tr.errors[rows])),
-        "reprojection_error_px": report.stats(rep_err[rows]),
-        "points_with_mean_error_over_2px": float(np.mean(rep_mean[k] > 2)),
-        "timing_s": timing,
-    }
-    with export.atomic_dir(output, overwrite, inputs) as tmp:
-        (tmp / "sparse").mkdir()
-        colmap.write_binary(tmp / "sparse", model_dir, files, points2D, points3D)
-        export.write_ply(tmp / "points.ply", res.points, colours[k], error=np.degrees(res.mean_error),
-                         parallax=np.degrees(res.parallax), n_inliers=res.n_inliers,
-                         **export.split_id(new_id[k]))
-        timing["write"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        c = rep["counts"]
-        timing["total"] = t0 - t_start
-        summary = [("method", method), ("model", str(model_dir)), ("total time", f"{timing['total']:.1f} s"),
-                   ("images", f"{len(ids)} posed, from {images}"),
-                   ("pairs", how),
-                   ("matches by stage (all pairs)", " → ".join(f"{a} {b}" for a, b in res.stages.items())),
-                   ("tracks", f"{T} built ({res.refused} joins refused: two keypoints of one image), "
-                              f"{c['kept']} kept"),
-                   ("discarded", ", ".join(f"{a}: {b}" for a, b in c["discarded"].items()) or "none")]
-        stat_rows = [("angular error (inliers)", rep["angular_error_deg"], "°"),
-                     ("reprojection error (inliers)", rep["reprojection_error_px"], "px")]
-        figs = cloud_views(res.points, rep_mean[k], "mean reprojection error (px)") + [
-            report.hist_svg([("built", all_lengths), ("kept (inliers)", lengths)], "Track length",
-                            "observations", integer=True),
-            report.hist_svg([("inliers", rep_err[rows])], "Reprojection error", "pixels"),
-            report.scatter_svg(np.degrees(res.parallax), rep_mean[k], "Error against parallax",
-                               "parallax of the winning pair (degrees)", "mean reprojection error (px)", logy=True),
-            report.bars_svg(c["discarded"], "Discarded tracks", "nothing discarded")]
-        tables = [("Per image (worst mean reprojection error first)",
-                   ("image", "observations", "kept", "dropped", "mean reproj. px", "mean angular °"),
-                   per_image_rows(rec, obs, rows, rep_err, tr.errors))]
-        report.write_html(tmp / "report.html", f"angtri triangulate — {method}", summary, stat_rows, figs,
-                          tables, run=rep["run"])
-        timing["report"] = time.perf_counter() - t0
-        timing["total"] = time.perf_counter() - t_start
-        report.write_json(tmp / "report.json", rep)
-    return rep
+    for a, b in pairs:
+        key = (scene.names[a], scene.names[b])
+        if key not in store:
+            (Ra, ta), (Rb, tb) = scene.pose(a), scene.pose(b)
+            if np.linalg.norm(scene.centres[a] - scene.centres[b]) > 0:   # one centre: nothing to triangulate
+                R = Rb @ Ra.T
+                m = matching.match(feature(a), feature(b), scene.camera(a), scene.camera(b), R, tb - R @ ta,
+                                   gray0=images.gray(a) if matcher == "verified" else None,
+                                   gray1=images.gray(b) if matcher == "verified" else None,
+                                   method=method, max_error=max_error, min_parallax=min_parallax,
+                                   epipolar_px=epipolar_px, ratio=ratio, matcher=matcher)
+                store.put(key, len(feature(a)), m.i0, m.i1, m.result.errors.sum(1),
+                          {k: int(v) for k, v in m.stages.items() if k != "keypoints"})
+            else:
+                store.put(key, features.count(scene.names[a]), np.empty(0, np.int64), np.empty(0, np.int64),
+                          np.empty(0))
+        i0, i1, err, st = store.get(key)
+        for k, v in st.items():
+            stages[k] = stages.get(k, 0) + v
+        if len(i0):
+            found.append((a, i0, b, i1, err))
+        stage.step()
+    store.flush()
+    return found, stages

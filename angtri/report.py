@@ -11,14 +11,16 @@ import sys
 import time
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .twoview import Status
 
-# report.json names of discard reasons (Status values; -1: a track too short)
+# report.json names of discard reasons: two-view Status values, and the
+# track-level reasons of `tracks` (too short, too few inliers, too few once
+# observations over the pixel bound are dropped)
 REASONS = {int(Status.BEHIND): "behind_camera", int(Status.LARGE_ERROR): "large_error",
            int(Status.LOW_PARALLAX): "low_parallax", int(Status.DEGENERATE): "degenerate",
-           -1: "too_short"}
+           -1: "too_short", -2: "few_inliers", -3: "large_reprojection_error"}
 
 
 def discarded(codes):
@@ -115,6 +117,18 @@ def _ranked(v, counts, ranks):
         part.partition(local)
         value.update({r + before: float(part[r]) for r in local})
     return value
+
+
+def options_in_degrees(options):
+    """A command's options as a report shows them: angles (radians in the
+    API: max_error, min_parallax) in degrees, as *_deg."""
+    out = {}
+    for k, v in options.items():
+        if k in ("max_error", "min_parallax"):
+            out[f"{k}_deg"] = None if v is None else round(math.degrees(v), 12)
+        else:
+            out[k] = v
+    return out
 
 
 def run_info(options):
@@ -359,6 +373,77 @@ def scatter_svg(x, y, title, xlabel, ylabel, colour=None, colour_label=None, max
         return [f'<circle cx="{a:.1f}" cy="{b:.1f}" r="1.6" fill="{c}"/>'
                 for a, b, c in zip(X(x[k]).tolist(), Y(y[k]).tolist(), [cols[i] for i in k.tolist()])]
     return _frame(title, xlabel, ("log10 " if logy else "") + ylabel, xl, yl, body, "; ".join(notes))
+
+
+def cloud_views(X, value, label):
+    """Top and side views of a point cloud along its principal axes."""
+    X = np.asarray(X, float)
+    ok = np.isfinite(X).all(1)
+    if ok.sum() < 3:
+        return []
+    c = np.median(X[ok], 0)
+    _, _, Vt = np.linalg.svd(X[ok][:5000] - c, full_matrices=False)
+    P = (X - c) @ Vt.T
+    return [scatter_svg(P[:, 0], P[:, 1], "Cloud, top view (principal axes 1-2)", "axis 1", "axis 2", value,
+                        label, equal=True),
+            scatter_svg(P[:, 0], P[:, 2], "Cloud, side view (principal axes 1-3)", "axis 1", "axis 3", value,
+                        label, equal=True)]
+
+
+@njit(cache=True, parallel=True)
+def _mean_depths(X, ptr, image, rows, C, out):
+    for k in prange(len(ptr) - 1):
+        s, n = 0.0, 0
+        for o in range(ptr[k], ptr[k + 1]):
+            if rows[o]:
+                j = image[o]
+                s += math.sqrt((X[k, 0] - C[j, 0]) ** 2 + (X[k, 1] - C[j, 1]) ** 2 + (X[k, 2] - C[j, 2]) ** 2)
+                n += 1
+        out[k] = s / n if n else np.nan
+
+
+def mean_depths(scene, X, rows):
+    """(T,) each track's mean distance from the cameras of its observations
+    `rows` (bool (M,)) to its point X (T, 3); NaN without such rows."""
+    out = np.empty(scene.num_points)
+    _mean_depths(np.ascontiguousarray(X, np.float64), scene.track_ptr, scene.track_image, rows,
+                 np.ascontiguousarray(scene.centres), out)
+    return out
+
+
+@njit(cache=True)
+def _per_image_sums(idx, inlier, rep, ang, n, k, se, ne, sa, na):
+    """Per image: observations, inliers, and the sum and count of the
+    inliers' finite reprojection and angular errors."""
+    for m in range(len(idx)):
+        i = idx[m]
+        n[i] += 1
+        if inlier[m]:
+            k[i] += 1
+            if math.isfinite(rep[m]):
+                se[i] += rep[m]
+                ne[i] += 1
+            if math.isfinite(ang[m]):
+                sa[i] += ang[m]
+                na[i] += 1
+
+
+def per_image_table(scene, inlier, rep_err, ang_err):
+    """(heading, header, rows) of the per-image table of a scene's
+    observations: name, observations, kept, dropped, mean reprojection
+    (px) and angular (deg) error of the kept ones; worst first."""
+    I = scene.num_images
+    n, k, ne, na = (np.zeros(I, np.int64) for _ in range(4))
+    se, sa = np.zeros(I), np.zeros(I)
+    _per_image_sums(scene.track_image, inlier, rep_err, ang_err, n, k, se, ne, sa, na)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        me, ma = se / ne, np.degrees(sa / na)
+    rows = [(scene.names[i], int(n[i]), int(k[i]), int(n[i] - k[i]), float(me[i]), float(ma[i]))
+            for i in np.flatnonzero(n)]
+    rows.sort(key=lambda x: -x[4] if np.isfinite(x[4]) else 0)
+    return ("Per image (worst mean reprojection error first)",
+            ("image", "observations", "kept", "dropped", "mean reproj. px", "mean angular °"),
+            [(a, o, b, d, f"{e:.3f}", f"{g:.4f}") for a, o, b, d, e, g in rows])
 
 
 # --- the page ------------------------------------------------------------------------

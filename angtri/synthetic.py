@@ -125,21 +125,41 @@ def _visible(cam, xc, kind):
     return uv, ok
 
 
-def synthetic_model(kind, n_points=400, n_images=6, seed=0, point_noise=0.05):
-    """A `pycolmap.Reconstruction` of `kind` ('pinhole', 'radial', 'fisheye'
-    or 'equirect') with Gaussian pixel noise, and its ground-truth points.
+def _scene(cam, poses, names, keypoints, tracks, xyz):
+    """A Scene of one camera, posed images with keypoints, and the points xyz
+    (T, 3) with tracks [(image row, keypoint)] per point."""
+    from .scene import Scene, csr, quaternion_from_rotation
+    scene = Scene.from_poses({1: cam}, np.arange(1, len(poses) + 1), names, np.ones(len(poses), np.int64),
+                             quaternion_from_rotation(np.array([R for R, _ in poses])),
+                             np.array([t for _, t in poses]), keypoints)
+    el = [e for tr in tracks for e in tr]
+    return scene.with_points(np.arange(1, len(xyz) + 1, dtype=np.uint64), xyz,
+                             np.tile(np.array([200, 120, 40], np.uint8), (len(xyz), 1)), np.zeros(len(xyz)),
+                             csr([len(tr) for tr in tracks]), [i for i, _ in el], [j for _, j in el])
 
-    Pinhole (and strongly distorted 'radial') cameras stand on an arc looking at a cloud; fisheye and
-    equirectangular cameras stand inside a 'room' of points around them, so
-    many observations lie more than 90 degrees off the optical axis. The
-    model's own point positions are the truth plus N(0, point_noise^2) noise,
-    as a stand-in for an earlier reconstruction. Returns (rec, {point_id: xyz}).
+
+def camera(model, width, height, params):
+    """A `scene.Camera` (id 1)."""
+    from .scene import Camera
+    return Camera(1, model, width, height, np.array(params, np.float64))
+
+
+def synthetic_model(kind, n_points=400, n_images=6, seed=0, point_noise=0.05, pixel_noise=None):
+    """A `Scene` of `kind` ('pinhole', 'radial', 'fisheye' or 'equirect')
+    with Gaussian pixel noise, and its ground-truth points (T, 3), row for
+    row with the scene's points.
+
+    Pinhole (and strongly distorted 'radial') cameras stand on an arc looking
+    at a cloud; fisheye and equirectangular cameras stand inside a 'room' of
+    points around them, so many observations lie more than 90 degrees off
+    the optical axis. The model's own point positions are the truth plus
+    N(0, point_noise^2) noise, as a stand-in for an earlier reconstruction.
+    pixel_noise: sigma in pixels (default: the kind's own, 0.5-1 px).
     """
-    import pycolmap
     rng = np.random.default_rng(seed)
     model, w, h, params, sigma = MODEL_KINDS[kind]
-    cam = pycolmap.Camera.create_from_model_name(1, model, 1.0, w, h)
-    cam.params = params
+    sigma = sigma if pixel_noise is None else pixel_noise
+    cam = camera(model, w, h, params)
     if kind in ("pinhole", "radial"):
         X = rng.normal(0, 1.0 if kind == "pinhole" else 0.3, (n_points, 3)) + (0, 0, 6)
         poses = [look_at(np.array([3 * np.sin(a), 0.3 * rng.normal(), 6 - 6 * np.cos(a)]), (0, 0, 6))
@@ -151,62 +171,20 @@ def synthetic_model(kind, n_points=400, n_images=6, seed=0, point_noise=0.05):
             c = rng.uniform(-0.6, 0.6, 3)
             R = random_rotation(rng)
             poses.append((R, -R @ c))
-    rec = pycolmap.Reconstruction()
-    rec.add_camera_with_trivial_rig(cam)
-    tracks = {k: [] for k in range(n_points)}
-    for i, (R, t) in enumerate(poses, start=1):
+    tracks = [[] for _ in range(n_points)]
+    keypoints = []
+    for i, (R, t) in enumerate(poses):
         xc = X @ R.T + t
         uv, ok = _visible(cam, xc, kind)
         idx = np.flatnonzero(ok)
-        kp = uv[idx] + rng.normal(0, sigma, (len(idx), 2))
-        img = pycolmap.Image(name=f"{kind}_{i:03d}.png", keypoints=kp, camera_id=1, image_id=i)
-        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+        keypoints.append(uv[idx] + rng.normal(0, sigma, (len(idx), 2)))
         for j, k in enumerate(idx):
             tracks[k].append((i, j))
-    gt = {}
-    for k, els in tracks.items():
-        if len(els) < 2:
-            continue
-        track = pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in els])
-        pid = rec.add_point3D(X[k] + rng.normal(0, point_noise, 3), track,
-                              np.array([200, 120, 40], np.uint8))
-        gt[pid] = X[k]
-    return rec, gt
-
-
-def strip_model(n_points=100_000, n_images=200, seed=0, sigma=1.0):
-    """A large pinhole model for benchmarks: `n_images` cameras on a line,
-    looking sideways at a strip of points, each point seen by about ten of
-    them (with the defaults, ~1 M observations). Returns (rec, {pid: xyz})."""
-    import pycolmap
-    rng = np.random.default_rng(seed)
-    cam = pycolmap.Camera.create_from_model_name(1, "PINHOLE", 500.0, 640, 480)
-    cam.params = [500.0, 500.0, 320.0, 240.0]
-    X = np.column_stack([rng.uniform(-3, n_images + 3, n_points), rng.uniform(-3, 3, n_points),
-                         rng.uniform(6, 10, n_points)])
-    rec = pycolmap.Reconstruction()
-    rec.add_camera_with_trivial_rig(cam)
-    tracks = [[] for _ in range(n_points)]
-    for i in range(n_images):
-        R = rotation(rng.normal(0, 0.01, 3))
-        t = -R @ np.array([i, rng.normal(0, 0.1), 0.0])
-        xc = X @ R.T + t
-        uv = xc[:, :2] / xc[:, 2:] * 500.0 + (320.0, 240.0)
-        idx = np.flatnonzero((uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480))
-        kp = uv[idx] + rng.normal(0, sigma, (len(idx), 2))
-        img = pycolmap.Image(name=f"strip_{i:04d}.png", keypoints=kp, camera_id=1, image_id=i + 1)
-        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
-        for j, k in enumerate(idx):
-            tracks[k].append((i + 1, j))
-    gt = {}
-    for k, els in enumerate(tracks):
-        if len(els) < 2:
-            continue
-        pid = rec.add_point3D(X[k] + rng.normal(0, 0.05, 3),
-                              pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in els]),
-                              np.array([200, 120, 40], np.uint8))
-        gt[pid] = X[k]
-    return rec, gt
+    keep = [k for k in range(n_points) if len(tracks[k]) >= 2]
+    xyz = X[keep] + rng.normal(0, point_noise, (len(keep), 3))
+    scene = _scene(cam, poses, [f"{kind}_{i + 1:03d}.png" for i in range(n_images)], keypoints,
+                   [tracks[k] for k in keep], xyz)
+    return scene, X[keep]
 
 
 # --- rendered image pairs of a textured room (fisheye and 360 fixtures) -------
@@ -247,7 +225,7 @@ def room_textures(seed=0, size=1024):
 
 
 def render_room(cam, R, t, textures, half=ROOM, supersample=2):
-    """BGR uint8 image of the textured room seen by pycolmap camera `cam`
+    """BGR uint8 image of the textured room seen by camera `cam`
     with cam_from_world (R, t), box-filtered from supersample^2 rays per
     pixel. Rays come from `cameras.cam_rays`, as angtri reads them."""
     import cv2
@@ -290,10 +268,7 @@ PAIR_KINDS = {
 def room_pair(kind, seed=0):
     """(camera, (R0, t0), (R1, t1)) of a rendered pair: two cameras 0.5 apart
     inside the room, the second turned a little."""
-    import pycolmap
-    model, w, h, params = PAIR_KINDS[kind]
-    cam = pycolmap.Camera.create_from_model_name(1, model, 1.0, w, h)
-    cam.params = params
+    cam = camera(*PAIR_KINDS[kind])
     R0 = rotation([0.0, 0.3, 0.0])
     R1 = rotation([0.05, 0.15, -0.08])
     c0, c1 = np.array([-0.25, 0.1, -0.3]), np.array([0.25, 0.0, -0.2])
@@ -303,10 +278,7 @@ def room_pair(kind, seed=0):
 def room_sequence(kind, n=4, seed=0):
     """(camera, [cam_from_world (R, t)] * n): a short walk through the room,
     each camera turned a little more than the last (the multi-view fixtures)."""
-    import pycolmap
-    model, w, h, params = PAIR_KINDS[kind]
-    cam = pycolmap.Camera.create_from_model_name(1, model, 1.0, w, h)
-    cam.params = params
+    cam = camera(*PAIR_KINDS[kind])
     poses = []
     for k in range(n):
         s = k / max(n - 1, 1)
@@ -334,15 +306,15 @@ def write_text_model(folder, cam, poses, names):
 # --- big models written straight to COLMAP binary files (benchmarks) ---------
 
 def _write_model(folder, poses, X, rng, sigma=1.0, in_view=None):
-    """cameras.bin, images.bin and points3D.bin of PINHOLE 640x480 (f 500)
-    cameras `poses` [(R, t)] seeing points X with pixel noise sigma; points
-    seen fewer than twice are left out. in_view(i, idx) -> candidate point
-    indices for image i (default: all). Returns the number of observations."""
-    from . import colmap
+    """A binary model in `folder` of PINHOLE 640x480 (f 500) cameras `poses`
+    [(R, t)] seeing points X with pixel noise sigma; points seen fewer than
+    twice are left out. in_view(i) -> candidate point indices for image i
+    (default: all). Returns the number of observations."""
+    from .io.colmap import write_model
+    from .scene import Scene, csr, quaternion_from_rotation
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    mid = colmap._MODEL_ID["PINHOLE"]
-    cams = {1: (mid, 640, 480, np.array([500.0, 500.0, 320.0, 240.0]))}
+    cam = camera("PINHOLE", 640, 480, [500.0, 500.0, 320.0, 240.0])
     kps, obs_p, obs_i, obs_j = [], [], [], []
     for i, (R, t) in enumerate(poses):
         cand = np.arange(len(X)) if in_view is None else in_view(i)
@@ -352,46 +324,23 @@ def _write_model(folder, poses, X, rng, sigma=1.0, in_view=None):
         idx = cand[ok]
         kps.append(uv[ok] + rng.normal(0, sigma, (len(idx), 2)))
         obs_p.append(idx)
-        obs_i.append(np.full(len(idx), i + 1, np.uint32))
-        obs_j.append(np.arange(len(idx), dtype=np.uint32))
+        obs_i.append(np.full(len(idx), i, np.int64))
+        obs_j.append(np.arange(len(idx), dtype=np.int64))
     p, im, j = np.concatenate(obs_p), np.concatenate(obs_i), np.concatenate(obs_j)
     order = np.lexsort((im, p))
     p, im, j = p[order], im[order], j[order]
     count = np.bincount(p, minlength=len(X))
     keep = count[p] >= 2
-    p, im, j = p[keep], im[keep], j[keep]
     pts = np.flatnonzero(count >= 2)
-    ptr = np.concatenate([[0], np.cumsum(count[pts])]).astype(np.int64)
-    pid = np.full(len(X), colmap.INVALID_POINT3D, np.uint64)
-    pid[pts] = pts + 1
-    imgs, points2D = {}, {}
-    for i, (R, t) in enumerate(poses):
-        q = _quaternion(R)
-        imgs[i + 1] = (q, np.asarray(t, float), 1, f"img_{i:05d}.png")
-        points2D[i + 1] = (kps[i], pid[obs_p[i]])
-    (folder / "cameras.bin").write_bytes(colmap._cameras_bin(cams))
-    colmap._write_images_bin(folder / "images.bin", imgs, points2D)
-    xyz = X[pts] + rng.normal(0, 0.05, (len(pts), 3))
-    rgb = np.tile(np.array([200, 120, 40], np.uint8), (len(pts), 1))
-    (folder / "points3D.bin").write_bytes(colmap._points3D_bin(
-        (pts + 1).astype(np.uint64), xyz, rgb, np.zeros(len(pts)), ptr, np.column_stack([im, j])))
-    return int(ptr[-1])
-
-
-def _quaternion(R):
-    """Unit quaternion (w, x, y, z) of a rotation matrix near the identity or not."""
-    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    if w > 1e-3:
-        return np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
-                         (R[1, 0] - R[0, 1]) / (4 * w)])
-    i = int(np.argmax(np.diag(R)))
-    j, k = (i + 1) % 3, (i + 2) % 3
-    v = np.empty(4)
-    v[1 + i] = np.sqrt(max(0.0, 1 + R[i, i] - R[j, j] - R[k, k])) / 2
-    v[0] = (R[k, j] - R[j, k]) / (4 * v[1 + i])
-    v[1 + j] = (R[j, i] + R[i, j]) / (4 * v[1 + i])
-    v[1 + k] = (R[k, i] + R[i, k]) / (4 * v[1 + i])
-    return v
+    scene = Scene.from_poses({1: cam}, np.arange(1, len(poses) + 1),
+                             [f"img_{i:05d}.png" for i in range(len(poses))], np.ones(len(poses), np.int64),
+                             quaternion_from_rotation(np.array([R for R, _ in poses])),
+                             np.array([t for _, t in poses]), kps)
+    scene = scene.with_points((pts + 1).astype(np.uint64), X[pts] + rng.normal(0, 0.05, (len(pts), 3)),
+                              np.tile(np.array([200, 120, 40], np.uint8), (len(pts), 1)), np.zeros(len(pts)),
+                              csr(count[pts]), im[keep], j[keep])
+    write_model(scene, folder)
+    return scene.num_observations
 
 
 def write_strip_model(folder, n_points=100_000, n_images=200, seed=0, sigma=1.0):

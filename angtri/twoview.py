@@ -103,23 +103,39 @@ def _thresholds(max_error, min_parallax):
     return _cos_sin(max_error, np.pi) + _cos_sin(min_parallax, 0.0)
 
 
-def points_and_status(rays0, rays1, t, method, max_error=None, min_parallax=None):
+def points_and_status(rays0, rays1, t, method, max_error=None, min_parallax=None, out=None):
     """`triangulate(rays0, rays1, I, t, ...)`'s points and status alone, for
-    callers that need no angles (retriangulate's hypotheses: 10 per track):
-    no arctan2 of them, and the inputs taken as they are: (N, 3) float64
-    C-contiguous rays, per-point t (N, 3) with |t| > 0, R the identity."""
-    th = _thresholds(max_error, min_parallax)
-    n = len(rays0)
+    callers that need no angles (retriangulate's hypotheses: 10 per track),
+    the inputs taken as they are: (N, 3) float64 C-contiguous rays,
+    per-point t (N, 3) with |t| > 0, R the identity. out: (points (N, 3),
+    status (N,) int8) to fill."""
+    R = np.eye(3).reshape(1, 3, 3)
+    points, status, _, _ = _per_point(rays0, rays1, R, t, method, _thresholds(max_error, min_parallax),
+                                      angles=False, out=out)
+    return points, status
+
+
+def _per_point(f0, f1, R, t, method, th, angles=True, out=None):
+    """(points, status, errors, parallax) from the per-point kernels, in
+    chunks whose angle scratch stays in cache; one vectorised sqrt and
+    arctan2 per chunk turns its angle pairs into radians (errors and
+    parallax None without `angles`)."""
+    n = len(f0)
     kernel = _kernels.KERNELS[method]
-    points, status = np.empty((n, 3)), np.empty(n, np.int8)
+    points, status = (np.empty((n, 3)), np.empty(n, np.int8)) if out is None else out
+    errors, parallax = (np.empty((n, 2)), np.empty(n)) if angles else (None, None)
     c = min(n, _CHUNK)
     e, x_e, p, x_p = np.empty((c, 2)), np.empty((c, 2)), np.empty(c), np.empty(c)
-    R = np.eye(3).reshape(1, 3, 3)
     for a in range(0, n, _CHUNK):
         b = min(n, a + _CHUNK)
-        kernel(rays0[a:b], rays1[a:b], R, t[a:b], th, points[a:b], status[a:b], e[:b - a],
-               x_e[:b - a], p[:b - a], x_p[:b - a])
-    return points, status
+        if angles:
+            e, p = errors[a:b], parallax[a:b]
+        kernel(f0[a:b], f1[a:b], R[a:b] if len(R) > 1 else R, t[a:b] if len(t) > 1 else t, th,
+               points[a:b], status[a:b], e[:b - a], x_e[:b - a], p[:b - a], x_p[:b - a])
+        if angles:
+            np.arctan2(np.sqrt(e, out=e), x_e[:b - a], out=e)
+            np.arctan2(np.sqrt(p, out=p), x_p[:b - a], out=p)
+    return points, status, errors, parallax
 
 
 def _cos_sin(angle, disabled):
@@ -151,22 +167,7 @@ def triangulate(rays0, rays1, R, t, method="l1", *, max_error=None,
     th = _thresholds(max_error, min_parallax)
     if len(R) == 1 and len(t) == 1:
         return _single_pose(f0, f1, R[0], t[0], method, th)
-    out = Triangulation(np.empty((n, 3)), np.empty(n, np.int8),
-                        np.empty((n, 2)), np.empty(n))
-    # Per-point poses: angles leave the kernel as (|a x b|^2, a . b); a
-    # chunk's scratch stays in cache and one vectorised sqrt + arctan2 per
-    # chunk turns pairs into radians (see _kernels).
-    kernel = _kernels.KERNELS[method]
-    x_e, x_p = np.empty((_CHUNK, 2)), np.empty(_CHUNK)
-    for a in range(0, n, _CHUNK):
-        b = min(n, a + _CHUNK)
-        e, p = out.errors[a:b], out.parallax[a:b]
-        kernel(f0[a:b], f1[a:b], R[a:b] if len(R) > 1 else R,
-               t[a:b] if len(t) > 1 else t, th, out.points[a:b],
-               out.status[a:b], e, x_e[:b - a], p, x_p[:b - a])
-        np.arctan2(np.sqrt(e, out=e), x_e[:b - a], out=e)
-        np.arctan2(np.sqrt(p, out=p), x_p[:b - a], out=p)
-    return out
+    return Triangulation(*_per_point(f0, f1, R, t, method, th))
 
 
 def _single_pose(f0, f1, R, t, method, th):

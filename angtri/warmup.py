@@ -1,9 +1,10 @@
 """Compile and cache angtri's numba kernels (`make install` runs it), so that
-a user's first command does not sit still for tens of seconds compiling:
+a user's first command does not sit still for minutes compiling:
 `python -m angtri.warmup`. It also writes the bytecode of angtri's own
 modules, which an editable install (and PYTHONDONTWRITEBYTECODE) leaves
-unwritten: 0.1-0.15 s of every command's start-up otherwise."""
+unwritten."""
 import compileall
+import math
 import tempfile
 from pathlib import Path
 
@@ -13,7 +14,7 @@ FIXTURES = Path(__file__).resolve().parents[1] / "data_fixtures"
 def main():
     import numpy as np
     import angtri
-    from angtri.matching import epipolar_match
+    from angtri import cameras, matching, synthetic
     rng = np.random.default_rng(0)
     f = rng.normal(size=(64, 3)) + [0, 0, 4]
     for m in angtri.METHODS:   # one pose (structure-of-arrays kernels), then per-point poses
@@ -21,21 +22,25 @@ def main():
                            min_parallax=0.01).errors
         angtri.triangulate(f, f + [0.1, 0, 0], np.broadcast_to(np.eye(3), (64, 3, 3)),
                            np.broadcast_to([0.1, 0, 0], (64, 3)), m)
-    import pycolmap
-    from angtri.cameras import cam_rays, project
-    for model in ("PINHOLE", "SIMPLE_RADIAL"):   # the closed-form projection and unprojection
-        cam = pycolmap.Camera.create_from_model_name(1, model, 500.0, 640, 480)
-        project(cam, cam_rays(cam, rng.uniform(0, 480, (64, 2))))
+    for model, params in (("PINHOLE", [500.0, 500.0, 320.0, 240.0]), ("SIMPLE_RADIAL", [500.0, 320.0, 240.0, 0.01])):
+        cam = synthetic.camera(model, 640, 480, params)   # the closed-form projection and unprojection
+        cameras.project(cam, cameras.cam_rays(cam, rng.uniform(0, 480, (64, 2))))
     d = rng.integers(0, 255, (64, 128)).astype(np.uint8)
-    epipolar_match(f, f, d, d, np.eye(3), [1.0, 0, 0], 0.01)
-    if (FIXTURES / "pinhole_model").is_dir():  # a source checkout: the pipelines too
-        from angtri.pair import run_pair
-        from angtri.pipeline import run_retriangulate
+    matching.epipolar_match(f, f, d, d, np.eye(3), [1.0, 0, 0], 0.01)
+    for method in angtri.METHODS:
+        for refine in ("angular", "reprojection", "none"):
+            scene, _ = synthetic.synthetic_model("pinhole", n_points=30, n_images=3)
+            angtri.retriangulate(scene, method=method, refine=refine, max_error=math.radians(2))
+    if (FIXTURES / "pinhole_model").is_dir():  # a source checkout: the commands too
+        from angtri.commands import pair, retriangulate, triangulate
         with tempfile.TemporaryDirectory() as tmp:
-            run_retriangulate(FIXTURES / "pinhole_model", Path(tmp) / "r")   # text
-            run_retriangulate(Path(tmp) / "r" / "sparse", Path(tmp) / "b")   # binary
+            retriangulate.main(model=FIXTURES / "pinhole_model", output=Path(tmp) / "r")   # text
+            retriangulate.main(model=Path(tmp) / "r" / "sparse", output=Path(tmp) / "b")   # binary
             p = FIXTURES / "pair_fisheye"
-            run_pair(p / "image0.jpg", p / "image1.jpg", Path(tmp) / "p", pose=p / "pose.json")
+            pair.main(image0=p / "image0.jpg", image1=p / "image1.jpg", output=Path(tmp) / "p",
+                      pose=p / "pose.json")
+            m = FIXTURES / "multiview_fisheye"
+            triangulate.main(model=m / "model", images=m / "images", output=Path(tmp) / "t")
     import angtri.cli
     for package in (angtri, angtri.cli):
         compileall.compile_dir(str(Path(package.__file__).resolve().parent), quiet=1)

@@ -23,8 +23,9 @@ import numpy as np
 import pycolmap
 
 from angtri import synthetic
-from angtri.cameras import observations
-from angtri.colmap import read_model
+from angtri.cameras import track_rays
+from angtri.io.colmap import read_model
+from angtri.tracks import retriangulate_tracks
 
 REALDATA = Path(os.environ.get("ANGTRI_REALDATA", Path(__file__).resolve().parents[2] / "shared" / "realdata"))
 
@@ -50,7 +51,7 @@ def pycolmap_io(model, tmp):
     return time.perf_counter() - t
 
 
-def estimator_loop(rec, obs):
+def estimator_loop(rec):
     """Seconds of COLMAP's estimator over every track, with the gathering
     of its inputs from the Reconstruction a caller has to do (also alone)."""
     opts = pycolmap.EstimateTriangulationOptions()
@@ -73,20 +74,20 @@ def estimator_loop(rec, obs):
 
 def in_process(model, label):
     rec = pycolmap.Reconstruction(str(model))
-    light, arrays = read_model(model, with_arrays=True, light=True)
-    obs = observations(light, arrays)
-    L = np.diff(obs.ptr)
-    angtri.retriangulate(light, observations=obs)   # load the kernels
+    scene = read_model(model)
+    rays = track_rays(scene)
+    L = scene.track_lengths
+    retriangulate_tracks(scene, rays)   # load the kernels
     rows = []
     for refine in ("angular", "none"):
         t = time.perf_counter()
-        angtri.retriangulate(light, refine=refine, observations=obs)
+        retriangulate_tracks(scene, rays, refine=refine)
         rows.append((refine, time.perf_counter() - t))
-    theirs, est = estimator_loop(rec, obs)
+    theirs, est = estimator_loop(rec)
     print(f"  {label}: {len(L):,} tracks, length {L.min()}-{L.max()} (mean {L.mean():.1f}); "
           f"COLMAP's estimator loop {theirs:.2f} s ({est:.2f} s without gathering its inputs)")
     for refine, ours in rows:
-        print(f"    angtri.retriangulate, refine {refine:<8} {ours:6.2f} s   "
+        print(f"    tracks.retriangulate_tracks, refine {refine:<8} {ours:6.2f} s   "
               f"{theirs / ours:5.1f}x the loop ({est / ours:.1f}x the estimator alone)")
 
 

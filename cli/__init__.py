@@ -1,21 +1,24 @@
-"""angtri's command line. `run` is the entry point of `angtri` and
-`python -m angtri`: it takes SIGINT and SIGTERM before the command line's
-imports (angtri/__init__ already did, when it started the process), so a
-signal during start-up ends the process with one line and the usual exit code
-(nothing is written yet), never a traceback. When the command is done it
-ends the process at once: its outputs are closed and in place by then, and
-Python's own teardown of numba, LLVM and pycolmap took 0.4-0.5 s more.
-"""
+"""angtri's console script: `run` is the entry point of `angtri` and `python -m angtri`."""
 import os
+import signal
 import sys
-
-from .. import _take_signals
 
 
 def run(argv=None):
-    _take_signals()
-    from .main import main  # main() replaces both handlers with its own
-    code = main(argv)
+    """The command line as a process, which ends here with its exit code.
+
+    SIGINT and SIGTERM are recorded from the first line on, before the
+    command line's own imports, so that a signal during start-up too ends
+    in one line. The process ends with os._exit once stdout and stderr are
+    flushed (every output is closed and in place by then): Python's
+    teardown of numba, LLVM and pycolmap takes 0.3-0.5 s, and it puts the
+    default signal handlers back first, so a signal in that time would end
+    a run that succeeded with "killed by the signal"."""
+    taken = []
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda signum, frame: taken.append(signum))
+    from .main import main
+    code = main(argv, taken=taken)
     try:
         sys.stdout.flush()
         sys.stderr.flush()
@@ -25,4 +28,4 @@ def run(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(run())
+    run()

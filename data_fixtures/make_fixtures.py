@@ -9,27 +9,29 @@ file) from the repository root.
   pose, the geometry the pair is checked against.
 """
 import json
+import sys
 from pathlib import Path
 
 import angtri  # noqa: F401  (loads zlib before pycolmap)
 import cv2
 
 from angtri import synthetic
+from angtri.io import colmap
 
-HERE = Path(__file__).resolve().parent
+HERE = Path(sys.argv[2]) if len(sys.argv) > 2 else Path(__file__).resolve().parent
 
 
 def models():
     for kind in ("pinhole", "fisheye", "equirect"):
-        rec, gt = synthetic.synthetic_model(kind, n_points=300, n_images=6, seed=1)
+        scene, truth = synthetic.synthetic_model(kind, n_points=300, n_images=6, seed=1)
         out = HERE / f"{kind}_model"
-        out.mkdir(exist_ok=True)
-        rec.write_text(str(out))
+        out.mkdir(parents=True, exist_ok=True)
+        colmap.to_reconstruction(scene).write_text(str(out))   # COLMAP's own text layout
         with open(out / "ground_truth.txt", "w") as f:
             f.write("# POINT3D_ID X Y Z (true positions)\n")
-            for pid, x in sorted(gt.items()):
+            for pid, x in zip(scene.point_ids, truth):
                 f.write(f"{pid} {x[0]:.12g} {x[1]:.12g} {x[2]:.12g}\n")
-        print(f"{out}: {rec.num_images()} images, {rec.num_points3D()} points")
+        print(f"{out}: {scene.num_images} images, {scene.num_points} points")
 
 
 def pairs():
@@ -37,7 +39,7 @@ def pairs():
     for kind in synthetic.PAIR_KINDS:
         cam, (R0, t0), (R1, t1) = synthetic.room_pair(kind)
         out = HERE / f"pair_{kind}"
-        out.mkdir(exist_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
         for name, (R, t) in (("image0.jpg", (R0, t0)), ("image1.jpg", (R1, t1))):
             cv2.imwrite(str(out / name), synthetic.render_room(cam, R, t, textures),
                         [cv2.IMWRITE_JPEG_QUALITY, 92])
@@ -72,8 +74,7 @@ def sequences(n=4):
         print(f"{out}: {cam.model_name} {cam.width}x{cam.height}, {n} views")
 
 
-if __name__ == "__main__":
-    import sys
-    todo = sys.argv[1:] or ["models", "pairs", "sequences"]
+if __name__ == "__main__":   # make_fixtures.py [models|pairs|sequences|all [FOLDER]]
+    todo = ["models", "pairs", "sequences"] if len(sys.argv) < 2 or sys.argv[1] == "all" else [sys.argv[1]]
     for name in todo:
         globals()[name]()

@@ -1,13 +1,7 @@
-import os
-from pathlib import Path
-
 import pytest
 
 import angtri  # noqa: F401  (loads the system zlib before pycolmap)
-
-ROOT = Path(__file__).resolve().parents[1]
-REALDATA = Path(os.environ.get("ANGTRI_REALDATA", ROOT.parent / "shared" / "realdata"))
-FIXTURES = ROOT / "data_fixtures"
+from tests.helpers import REALDATA
 
 
 @pytest.fixture(scope="session")

@@ -1,9 +1,6 @@
 """`angtri evaluate`: the baselines against their own definitions, and the
 paper's optimality claim on the full synthetic protocol (quick size)."""
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -11,6 +8,7 @@ from scipy.optimize import minimize_scalar
 
 from angtri import evaluate as ev
 from angtri import synthetic
+from tests.helpers import cli
 
 
 def _problems(config, n, d, sigma, seed=0):
@@ -110,11 +108,10 @@ def test_lowest_counts_ties_for_every_method():
     assert list(w["b"]) == [True, True, True]
 
 
-def test_evaluate_quick_reproduces_the_paper(tmp_path):
+def test_evaluate_quick_reproduces_the_paper(tmp_path, monkeypatch):
     out = tmp_path / "ev"
-    env = {**os.environ, "ANGTRI_REALDATA": str(tmp_path / "none")}
-    p = subprocess.run([sys.executable, "-m", "angtri.cli.main", "evaluate", "--quick", "-o", str(out), "-q"],
-                       capture_output=True, text=True, timeout=900, env=env)
+    monkeypatch.setenv("ANGTRI_REALDATA", str(tmp_path / "none"))
+    p = cli("evaluate", "--quick", "-o", out, "-q")
     assert p.returncode == 0, p.stderr
     r = json.loads((out / "evaluation.json").read_text())
     assert r["problems"] >= 100_000
@@ -128,7 +125,8 @@ def test_evaluate_quick_reproduces_the_paper(tmp_path):
     assert set(r["speed"]) == set(ev.METHODS) and r["relative_speed"]["midpoint"] == 1.0
     # angtri's kernels are far faster than the image-space optimal baselines
     assert r["speed"]["l1"] > 10 * r["speed"]["hs_l2"]
-    assert (out / "fig5.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    svg = (out / "fig5.svg").read_text()
+    assert svg.startswith("<svg") and svg.count("<polyline") == 2 * len(ev.METHODS)
     t2, t3 = (out / "table2.md").read_text(), (out / "table3.md").read_text()
     assert "| θ0 + θ1 |" in t2 and "| l1 |" in t3
     acc = r["accuracy"]

@@ -4,8 +4,6 @@ import pytest
 
 import angtri  # noqa: F401  (system zlib before pycolmap)
 from angtri import report, synthetic
-from angtri.cameras import observations
-from angtri.pipeline import per_image_rows
 
 
 @pytest.mark.parametrize("case", ["uniform", "lognormal", "constant", "signed", "one", "ties",
@@ -34,19 +32,17 @@ def test_stats_of_nothing():
     assert report.quantile(np.array([np.nan]), 0.5) is None
 
 
-def test_per_image_rows_against_a_loop():
-    rec, _ = synthetic.synthetic_model("pinhole", n_points=150, n_images=6, seed=2)
-    obs = observations(rec)
+def test_per_image_table_against_a_loop():
+    scene, _ = synthetic.synthetic_model("pinhole", n_points=150, n_images=6, seed=2)
     rng = np.random.default_rng(0)
-    m = len(obs.xy)
+    m = scene.num_observations
     inlier = rng.random(m) < 0.8
     rep, ang = rng.random(m), rng.random(m) * 1e-3
     rep[::17] = np.nan
-    rows = per_image_rows(rec, obs, inlier, rep, ang)
-    assert len(rows) == len(set(obs.image_ids))
+    _, _, rows = report.per_image_table(scene, inlier, rep, ang)
+    assert len(rows) == len(set(scene.track_image))
     for name, n, k, d, e, a in rows:
-        iid = next(i for i, im in rec.images.items() if im.name == name)
-        r = obs.image_ids == iid
+        r = scene.track_image == scene.names.index(name)
         assert (n, k, d) == (r.sum(), (r & inlier).sum(), (r & ~inlier).sum())
         assert e == f"{np.nanmean(rep[r & inlier]):.3f}"
         assert a == f"{np.degrees(ang[r & inlier].mean()):.4f}"

@@ -294,10 +294,10 @@ def test_lazy_angles_from_points_equal_the_kernels_angle_pairs():
 
 
 def test_vectorised_arctangent_against_extended_precision():
-    """_kernels.atan2_pos (y >= 0) within 3 ulp of atan2 in extended
+    """_geometry.atan2_pos (y >= 0) within 3 ulp of atan2 in extended
     precision over every octant and 24 decades, special values as numpy's."""
     from numba import njit
-    from angtri._kernels import atan2_pos
+    from angtri._geometry import atan2_pos
 
     @njit
     def many(y, x):

@@ -1,23 +1,17 @@
 """`angtri pair` against ground-truth geometry: Middlebury disparity,
 Fountain-P11 cameras, the Lund door model, and rendered fisheye / 360 pairs."""
 import json
-import math
-import subprocess
-import sys
 
 import numpy as np
 import open3d as o3d
 import pytest
 
-import angtri
 from angtri import datasets, synthetic
-from angtri.matching import epipolar_match
-from conftest import FIXTURES
+from tests.helpers import FIXTURES, cli
 
 
-def run(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "angtri.cli.main", "pair", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout)
+def run(*args):
+    return cli("pair", *args)
 
 
 def points(out):
@@ -49,6 +43,7 @@ def _middlebury_run(realdata, tmp_path, name, img1=None, rotate=None):
 
 
 @pytest.mark.realdata
+@pytest.mark.slow
 @pytest.mark.parametrize("name", MIDDLEBURY)
 def test_middlebury_depth_against_ground_truth_disparity(realdata, tmp_path, name):
     sc, pts, rel, rep = _middlebury_run(realdata, tmp_path, name)
@@ -66,6 +61,7 @@ def test_middlebury_depth_against_ground_truth_disparity(realdata, tmp_path, nam
 
 
 @pytest.mark.realdata
+@pytest.mark.slow
 def test_non_rectified_pair_keeps_the_ground_truth(realdata, tmp_path):
     """Image 1 warped by a pure rotation of its camera (a homography for a
     pinhole), the pose rotated with it: the ground truth stays exact, and the
@@ -105,6 +101,7 @@ def _fountain_pose(d, a, b, path):
 
 
 @pytest.mark.realdata
+@pytest.mark.slow
 def test_fountain_pairs_agree_with_each_other(realdata, tmp_path):
     """Two pairs sharing image 4, each with its own ground-truth pose, must put
     a keypoint of image 4 at the same 3D point."""
@@ -127,6 +124,7 @@ def test_fountain_pairs_agree_with_each_other(realdata, tmp_path):
 
 
 @pytest.mark.realdata
+@pytest.mark.slow
 def test_lund_model_pair_lands_on_the_model(realdata, tmp_path):
     from scipy.spatial import cKDTree
     import pycolmap
@@ -176,31 +174,6 @@ def test_rendered_wide_angle_pair(tmp_path, kind):
     assert np.median(rel[back]) < 0.01
 
 
-def test_epipolar_candidates_are_the_l1_correction():
-    """A pair is a candidate exactly when angtri's L1 triangulation moves a ray
-    by at most tol (and the point is in front), here with distinct descriptors
-    so each keypoint's only possible match is its own."""
-    rng = np.random.default_rng(4)
-    n, tol = 400, math.radians(0.5)
-    R, t = synthetic.rotation([0.1, -0.2, 0.05]), np.array([1.0, 0.2, -0.1])
-    X = synthetic.random_directions(n, rng) * rng.uniform(2, 6, (n, 1))
-    f0 = synthetic.perturb(X / np.linalg.norm(X, axis=1, keepdims=True), 0.6 * tol, rng)
-    x1 = X @ R.T + t
-    f1 = synthetic.perturb(x1 / np.linalg.norm(x1, axis=1, keepdims=True), 0.6 * tol, rng)
-    desc = np.eye(n, dtype=np.float32)
-    i0, i1, n_cand = epipolar_match(f0, f1, desc, desc, R, t, tol, ratio=1.0)
-    assert np.all(i0 == i1)
-    res = angtri.triangulate(f0, f1, R, t, "l1")
-    moved = res.errors.max(1)
-    margin = 1e-9
-    expect = (moved < tol - margin) & (res.status != angtri.Status.BEHIND)
-    found = np.zeros(n, bool)
-    found[i0] = True
-    clear = np.abs(moved - tol) > margin
-    assert np.array_equal(found[clear], expect[clear])
-    assert 0.2 < expect.mean() < 0.95  # both sides of the threshold are exercised
-
-
 # --- bad input -------------------------------------------------------------
 
 def _pose(tmp_path, **changes):
@@ -242,7 +215,7 @@ def test_bad_input_fails_cleanly(tmp_path, case):
     d = FIXTURES / "pair_fisheye"
     out = tmp_path / "out"
     p = run(image or d / "image0.jpg", d / "image1.jpg", "--pose", pose or d / "pose.json",
-            "-o", out, timeout=60)
+            "-o", out)
     assert p.returncode != 0
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("angtri: error:"), p.stderr

@@ -1,0 +1,1 @@
+"""One module per command: compute(...) -> a result dataclass, write(result, folder), main(**options)."""

@@ -1,0 +1,113 @@
+"""Features and matches on disk in hloc's HDF5 layout, with what angtri adds.
+
+features.h5: one group per image name holding `keypoints` (N, 2) float64
+in hloc's pixel convention (the centre of the top-left pixel at (0, 0): a
+COLMAP pixel minus 0.5), `descriptors` (D, N) uint8, `scores` (N,) float32,
+`image_size` (2,) (width, height), and angtri's `angles` (N,) and `scales`
+(N,) float64 and attributes `upsampled`, `binary`.
+matches.h5: one group per pair `name0/name1` ("/" in a name as "-", as
+hloc) holding `matches0` (N0,) int32 (-1: no match) and `matching_scores0`
+(N0,) float64 (angtri: minus the match's angular error in radians), and
+attribute `stages` (JSON: matches left after each stage of the matcher).
+Each file records the settings it was made with (`settings`, JSON); a file
+made with other settings is not reused.
+"""
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..matching import Features
+
+
+def pair_key(name0, name1):
+    """hloc's group name of a pair."""
+    return "/".join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+class _Store:
+    def __init__(self, path, settings):
+        import h5py
+        self.path = Path(path)
+        self.settings = json.dumps(settings, sort_keys=True)
+        mode = "a"
+        if self.path.is_file():
+            try:
+                with h5py.File(self.path, "r") as f:
+                    if f.attrs.get("settings") != self.settings:
+                        mode = "w"   # made with other settings: start again
+            except OSError:
+                mode = "w"           # not an HDF5 file we can read (a cut-off write)
+        self.file = h5py.File(self.path, mode)
+        self.file.attrs["settings"] = self.settings
+
+    def close(self):
+        self.file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def flush(self):
+        self.file.flush()
+
+
+class FeatureStore(_Store):
+    """features.h5 (see the module docstring)."""
+
+    def __contains__(self, name):
+        g = self.file.get(name)
+        return g is not None and "keypoints" in g and g.attrs.get("complete", False)
+
+    def put(self, name, f: Features, size):
+        if name in self.file:
+            del self.file[name]
+        g = self.file.create_group(name)
+        g.create_dataset("keypoints", data=f.xy - 0.5)
+        g.create_dataset("descriptors", data=np.ascontiguousarray(f.desc.T))
+        g.create_dataset("scores", data=np.ones(len(f), np.float32))
+        g.create_dataset("image_size", data=np.array(size, np.int64))
+        g.create_dataset("angles", data=f.angle)
+        g.create_dataset("scales", data=f.scale)
+        g.attrs["upsampled"], g.attrs["binary"] = bool(f.upsampled), bool(f.binary)
+        g.attrs["complete"] = True   # last: a group cut off by a crash is redone
+
+    def get(self, name) -> Features:
+        g = self.file[name]
+        return Features(g["keypoints"][()] + 0.5, np.ascontiguousarray(g["descriptors"][()].T),
+                        g["angles"][()], g["scales"][()], bool(g.attrs["binary"]), bool(g.attrs["upsampled"]))
+
+    def count(self, name):
+        return len(self.file[name]["keypoints"])
+
+
+class MatchStore(_Store):
+    """matches.h5 (see the module docstring)."""
+
+    def __contains__(self, pair):
+        g = self.file.get(pair_key(*pair))
+        return g is not None and "matches0" in g and g.attrs.get("complete", False)
+
+    def put(self, pair, n0, i0, i1, error, stages=None):
+        key = pair_key(*pair)
+        if key in self.file:
+            del self.file[key]
+        m = np.full(n0, -1, np.int32)
+        m[i0] = i1
+        s = np.zeros(n0, np.float64)
+        s[i0] = -np.asarray(error, np.float64)
+        g = self.file.create_group(key)
+        g.create_dataset("matches0", data=m)
+        g.create_dataset("matching_scores0", data=s)
+        g.attrs["stages"] = json.dumps(stages or {})
+        g.attrs["complete"] = True
+
+    def get(self, pair):
+        """(i0, i1, error, stages) of a pair's matches: keypoint indices,
+        angular errors, the matches left after each stage of the matcher."""
+        g = self.file[pair_key(*pair)]
+        m = g["matches0"][()]
+        i0 = np.flatnonzero(m >= 0)
+        return i0, m[i0].astype(np.int64), -g["matching_scores0"][()][i0], json.loads(g.attrs["stages"])

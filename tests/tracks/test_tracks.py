@@ -1,0 +1,107 @@
+"""retriangulate_tracks end to end: against COLMAP's estimator and ground truth, outliers, the pixel bound."""
+import math
+
+import numpy as np
+import pycolmap
+import pytest
+
+from angtri.cameras import reprojection_errors, track_rays
+from angtri.synthetic import rotation, synthetic_model
+from angtri.tracks import FEW_INLIERS, REPROJECTION, retriangulate_tracks
+
+
+def colmap_estimator(scene):
+    """pycolmap.estimate_triangulation track by track, COLMAP's defaults."""
+    opts = pycolmap.EstimateTriangulationOptions()
+    opts.min_tri_angle = math.radians(1.5)
+    opts.ransac.max_error = math.radians(2.0)
+    opts.ransac.random_seed = 0
+    cams = [scene.camera(k).pycolmap() for k in range(scene.num_images)]
+    poses = [pycolmap.Rigid3d(pycolmap.Rotation3d(scene.rotations[k]), scene.trans[k]) for k in range(scene.num_images)]
+    X = np.full((scene.num_points, 3), np.nan)
+    for k in range(scene.num_points):
+        rows = scene.track_image[scene.track_ptr[k]:scene.track_ptr[k + 1]]
+        out = pycolmap.estimate_triangulation(scene.track_xy[scene.track_ptr[k]:scene.track_ptr[k + 1]],
+                                              [poses[i] for i in rows], [cams[i] for i in rows], opts)
+        if out is not None:
+            X[k] = out["xyz"]
+    return X
+
+
+# Pinhole with isotropic pixel noise: both are near maximum likelihood and
+# tie (each wins about half the points), so the bound there allows 6%.
+# Wide-angle cameras are where angular errors pay: there ours must be no
+# worse. Under Gaussian pixel noise the maximum-likelihood refinements are
+# reprojection (COLMAP's own criterion) and, nearly, l2's sum of squared
+# sines; l1's optimum (the default) is the robust one.
+@pytest.mark.parametrize("method,refine", [("l1", "reprojection"), ("l2", "angular")])
+@pytest.mark.parametrize("kind,slack", [("pinhole", 1.06), ("fisheye", 1.0), ("equirect", 1.0)])
+def test_synthetic_3d_error_no_worse_than_colmap(kind, slack, method, refine):
+    scene, truth = synthetic_model(kind, n_points=800, n_images=6, seed=3)
+    rays = track_rays(scene)
+    ours = retriangulate_tracks(scene, rays, method=method, refine=refine)
+    theirs = colmap_estimator(scene)
+    kept_theirs = np.isfinite(theirs).all(1)
+    assert ours.kept.mean() >= kept_theirs.mean() > 0.85
+    both = ours.kept & kept_theirs
+    err_ours = np.linalg.norm(ours.points - truth, axis=1)[both]
+    err_theirs = np.linalg.norm(theirs - truth, axis=1)[both]
+    assert np.median(err_ours) <= slack * np.median(err_theirs)
+    assert np.mean(err_ours < err_theirs) >= 0.5
+    assert np.median(err_ours) < 0.1  # the scene spans several units
+    if kind != "pinhole":  # wide-angle cameras: inliers far off the optical axis
+        off_axis = np.degrees(np.arctan2(np.linalg.norm(rays.rays[:, :2], axis=1), rays.rays[:, 2]))
+        assert (off_axis[ours.inlier] > 90).sum() > 50
+
+
+def test_every_method_and_refinement_agree_roughly_with_the_truth():
+    scene, truth = synthetic_model("pinhole", n_points=200, seed=4)
+    rays = track_rays(scene)
+    for method in ("l1", "l2", "linf", "midpoint"):
+        for refine in ("angular", "reprojection", "none"):
+            r = retriangulate_tracks(scene, rays, method=method, refine=refine)
+            assert np.median(np.linalg.norm(r.points[r.kept] - truth[r.kept], axis=1)) < 0.1, (method, refine)
+            assert (r.n_inliers[r.kept] >= 2).all() and (r.n_inliers[~r.kept] == 0).all()
+            assert (r.errors[r.inlier] <= math.radians(2)).all()
+
+
+def test_an_outlier_observation_is_rejected():
+    scene, truth = synthetic_model("pinhole", n_points=60, n_images=6, seed=7)
+    rays = track_rays(scene)
+    k = int(np.argmax(scene.track_lengths))
+    o = scene.track_ptr[k]
+    axis = np.cross(rays.dirs[o], [0.0, 1.0, 0.0])
+    rays.dirs[o] = rotation(0.1 * axis / np.linalg.norm(axis)) @ rays.dirs[o]   # 5.7 degrees off
+    r = retriangulate_tracks(scene, rays)
+    assert r.kept[k] and not r.inlier[o]
+    assert np.linalg.norm(r.points[k] - truth[k]) < 0.1
+
+
+def test_no_inlier_is_left_above_the_pixel_bound():
+    """With the bound (COLMAP's 4 px filter, here 1 px on 1-px noise)
+    every inlier reprojects within it, measured independently by the
+    camera model; the observations it drops are counted, tracks left with
+    too few inliers are dropped for that reason, and the rest of each
+    track is refined again."""
+    scene, truth = synthetic_model("pinhole", n_points=300, n_images=6, seed=8)
+    rays = track_rays(scene)
+    free = retriangulate_tracks(scene, rays, max_reproj_error=None)
+    bound = retriangulate_tracks(scene, rays, max_reproj_error=1.0)
+    e_free = reprojection_errors(scene, np.nan_to_num(free.points))
+    assert (e_free[free.inlier] > 1.0).sum() > 50   # the bound has work to do
+    e = reprojection_errors(scene, np.nan_to_num(bound.points))
+    assert (e[bound.inlier] <= 1.0).all()
+    np.testing.assert_array_equal(e[bound.inlier], bound.reproj[bound.inlier])
+    assert bound.dropped_reproj >= (free.inlier & ~bound.inlier & free.kept[scene.track_of]).sum() - \
+        (free.inlier & ~bound.kept[scene.track_of]).sum()
+    assert (bound.reasons[free.kept & ~bound.kept] == REPROJECTION).all() and (free.kept & ~bound.kept).any()
+    assert (bound.n_inliers[bound.kept] >= 2).all()
+    # a track that lost an observation was refined again: it moved from where it was
+    lost = np.flatnonzero(bound.kept & (bound.n_inliers < free.n_inliers))
+    assert np.median(np.linalg.norm(bound.points[lost] - free.points[lost], axis=1)) > 1e-6
+
+
+def test_min_track_length_drops_shorter_tracks():
+    scene, _ = synthetic_model("pinhole", n_points=200, n_images=6, seed=9)
+    r = retriangulate_tracks(scene, min_track_length=6)
+    assert (r.n_inliers[r.kept] >= 6).all() and (r.reasons == FEW_INLIERS).any()
