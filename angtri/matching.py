@@ -27,7 +27,7 @@ The matcher ("verified", the default) runs these stages, each counted:
    both ways: in no profile may a shift beyond 1 px beat the best within
    1 px by more than half a standard error (Fisher's z), so a clear peak
    elsewhere rejects the match and a flat profile on weak texture does not;
-   in the pixels SIFT worked in (upsampled images upsampled here too);
+   in the pixels SIFT worked in (enlarged images enlarged here too);
 6. depth support: at least 4 of the 16 nearest survivors in image 0 at a
    depth within 2% of the point's own.
 The "fast" matcher stops after stage 2 and keeps one match per pixel pair
@@ -43,8 +43,16 @@ from .cameras import cam_rays, pixel_angle, project
 
 FEATURES = ("sift", "orb", "akaze", "brisk")
 MATCHERS = ("verified", "fast")
-UPSAMPLE_BELOW = 1600   # SIFT on the image upsampled x2 when its longer side is shorter
-CONTRAST = 0.01         # SIFT DoG contrast threshold (COLMAP: 0.02 on its own scale space)
+UPSAMPLE_TO = 1600      # SIFT's input enlarged to this longer side, at most x2 (`upsample_factor`)
+CONTRAST = 0.0025       # SIFT DoG contrast threshold, OpenCV's scale (its default 0.04; COLMAP 0.02 on its own)
+CANDIDATE_RATIO = 0.95  # Lowe's ratio for the unverified candidates (`match`): loose, a track's geometry judges them
+
+
+def cache_settings():
+    """What a features.h5 and a matches.h5 made earlier must agree on to be
+    reused, beyond the options: (features', matches')."""
+    return ({"contrast": CONTRAST, "upsample_to": UPSAMPLE_TO},
+            {"candidate_ratio": CANDIDATE_RATIO})
 
 
 @dataclass
@@ -54,35 +62,50 @@ class Features:
     scaled to 0..255 as COLMAP stores it, or the bits of a binary
     descriptor); angle (N,) radians (image axes, y down; NaN when the
     detector has none); scale (N,) keypoint diameter in pixels; binary:
-    Hamming-type descriptor; upsampled: detected on the image upsampled x2."""
+    Hamming-type descriptor; upsample: the factor the image was enlarged by
+    for the detector (1: not at all)."""
     xy: np.ndarray
     desc: np.ndarray
     angle: np.ndarray
     scale: np.ndarray
     binary: bool = False
-    upsampled: bool = False
+    upsample: float = 1.0
 
     def __len__(self):
         return len(self.xy)
 
 
+def upsample_factor(width, height):
+    """How much SIFT's input is enlarged: to a longer side of UPSAMPLE_TO
+    pixels, by at most x2 (SIFT's own first octave doubles it again), never
+    shrunk. Small images have their finest repeatable keypoints below the
+    scale SIFT resolves at their own size (the Middlebury pairs at x2, a
+    720x1280 phone frame at x1.25); a photograph that large has enough."""
+    return float(min(2.0, max(1.0, UPSAMPLE_TO / max(width, height))))
+
+
+def _enlarged_size(width, height, factor):
+    return max(1, int(round(factor * width))), max(1, int(round(factor * height)))
+
+
 def features(img, kind="sift", max_features=None, upsample=None) -> Features:
     """Detect and describe keypoints of a BGR (or gray) uint8 image.
 
-    SIFT (default): contrast threshold 0.01; on images whose longer side is
-    under UPSAMPLE_BELOW px the image is upsampled x2 first (finer, more
-    repeatable keypoints on small sharp images; full-resolution photos
-    have enough without it), keypoints mapped back to the original pixels.
-    max_features: default 32768 for SIFT, 8192 for the others.
+    SIFT (default): contrast threshold CONTRAST, the image enlarged by
+    `upsample` first (default: `upsample_factor`), keypoints mapped back to
+    the original pixels. max_features: default 32768 for SIFT, 8192 for
+    the others (the strongest kept).
     """
     import cv2
     gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     h, w = gray.shape
     if upsample is None:
-        upsample = kind == "sift" and max(h, w) < UPSAMPLE_BELOW
+        upsample = upsample_factor(w, h) if kind == "sift" else 1.0
+    upsample = float(upsample)
     if max_features is None:
         max_features = 32768 if kind == "sift" else 8192
-    src = cv2.resize(gray, (2 * w, 2 * h), interpolation=cv2.INTER_LINEAR) if upsample else gray
+    size = _enlarged_size(w, h, upsample)
+    src = cv2.resize(gray, size, interpolation=cv2.INTER_LINEAR) if upsample != 1.0 else gray
     if kind == "sift":
         det = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=CONTRAST)
     elif kind == "orb":
@@ -100,11 +123,12 @@ def features(img, kind="sift", max_features=None, upsample=None) -> Features:
     if len(kps) > max_features:  # detectors without a feature budget
         keep = np.argsort([-k.response for k in kps], kind="stable")[:max_features]
         kps, desc = [kps[i] for i in keep], desc[keep]
-    f = 2.0 if upsample else 1.0
-    # OpenCV puts pixel centres at integers; resize maps x_up = 2 x + 0.5.
+    # OpenCV puts pixel centres at integers, COLMAP at +0.5; resize maps
+    # (x_big + 0.5) = (x + 0.5) * size / (w, h)
+    f = np.array([size[0] / w, size[1] / h])
     xy = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) / f
     angle = np.radians([k.angle if k.angle >= 0 else np.nan for k in kps])
-    scale = np.array([k.size for k in kps], dtype=np.float64) / f
+    scale = np.array([k.size for k in kps], dtype=np.float64) / np.sqrt(f[0] * f[1])
     if binary:
         desc = np.unpackbits(desc, axis=1)
     else:  # RootSIFT (Arandjelovic & Zisserman 2012), stored as COLMAP does
@@ -207,12 +231,14 @@ def _plane_angles(c, t):
     return np.mod(np.arctan2(c @ v, c @ u), np.pi)
 
 
-def epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.7, binary=False):
+def epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.7, binary=False, with_ratio=False):
     """Mutual, ratio-tested best matches among epipolar candidates.
 
     f0 (N0, 3), f1 (N1, 3) rays of cameras 0 and 1; d0, d1 uint8 (or any
     integer-valued) descriptors; x1 = R x0 + t; tol radians. Returns (i0, i1,
-    n_candidates) with n_candidates per keypoint of image 0.
+    n_candidates) with n_candidates per keypoint of image 0; with_ratio also
+    each match's Lowe ratio (its distance over the second best's, the
+    larger of the two directions; 0 where a keypoint has one candidate).
     """
     def unit(v):
         v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
@@ -245,13 +271,18 @@ def epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.7, binary=False):
             best[:], cnt[:] = -1, 0
         # Lowe's ratio on distances: squared L2 for float descriptors,
         # Hamming (the squared L2 of the unpacked bits) for binary ones.
-        passes = (e1 < ratio * e2) if binary else (e1 < ratio * ratio * e2)
-        out.append((best, passes, cnt))
-    (b0, p0, n0), (b1, p1, _) = out
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(np.isfinite(e2), e1 / e2, 0.0) if binary else np.sqrt(np.where(np.isfinite(e2), e1 / e2, 0.0))
+        passes = r < ratio
+        out.append((best, passes, cnt, r))
+    (b0, p0, n0, r0), (b1, p1, _, r1) = out
     i0 = np.flatnonzero((b0 >= 0) & p0)
     i1 = b0[i0]
     mutual = (b1[i1] == i0) & p1[i1]
-    return i0[mutual], i1[mutual], n0
+    i0, i1 = i0[mutual], i1[mutual]
+    if with_ratio:
+        return i0, i1, n0, np.maximum(r0[i0], r1[i1])
+    return i0, i1, n0
 
 
 # --- stage 4-6: verification through the local plane ---------------------------------
@@ -266,7 +297,11 @@ def local_geometry(cam0, cam1, R, t, xy0, X0, h=0.5):
     depth = np.linalg.norm(X0, axis=1)
     nrm = r0                                     # plane normal (unit)
     off = np.array([[h, 0.0], [0.0, h]])
-    x1c = project(cam1, X0 @ R.T + t, check_cheirality=False)
+    # the differences start where ray 0 meets the plane: X0 itself lies off
+    # ray 0 where the method moved ray 0 (l1 moves one ray), and a start at
+    # X0 would add that offset, over h, to every entry
+    base = r0 * ((nrm * X0).sum(1) / (nrm * r0).sum(1))[:, None]
+    x1c = project(cam1, base @ R.T + t, check_cheirality=False)
     J = np.empty((n, 2, 2))
     for a in range(2):
         ra = cam_rays(cam0, xy0 + off[a])
@@ -274,7 +309,7 @@ def local_geometry(cam0, cam1, R, t, xy0, X0, h=0.5):
         Y = ra * lam[:, None]
         J[:, :, a] = (project(cam1, Y @ R.T + t, check_cheirality=False) - x1c) / h
     step = 1e-3 * depth[:, None]
-    x1f = project(cam1, (X0 + step * r0) @ R.T + t, check_cheirality=False)
+    x1f = project(cam1, (base + step * r0) @ R.T + t, check_cheirality=False)
     e1 = x1f - x1c
     # ray 1 in camera 0's frame, from camera 1's centre c1 = -R^T t
     c1 = -(R.T @ t)
@@ -441,18 +476,30 @@ def _dense_check(imgA, imgB, xa, xb, e, J, radius, reach, tol_px, margin):
     return ok
 
 
-def dense_check(gray0, gray1, upsampled, xy0, xy1, J, e0, e1, radius=4, reach=8, tol_px=1.0, margin=0.5):
-    """Left-right dense check of `_dense_check` of the gray images, 0 -> 1
-    and back, at the resolution SIFT ran at (with `upsampled`, both
-    upsampled x2 here too, the window and the search range then in those
-    pixels)."""
-    g0 = np.ascontiguousarray(gray0, dtype=np.float32)
-    g1 = np.ascontiguousarray(gray1, dtype=np.float32)
-    if upsampled:
+def dense_factor(f0, f1, cam0, cam1):
+    """The factor both images of a pair are enlarged by for the dense check:
+    the one SIFT ran at, where both were enlarged alike, else none."""
+    same = f0.upsample == f1.upsample and (cam0.width, cam0.height) == (cam1.width, cam1.height)
+    return f0.upsample if same else 1.0
+
+
+def dense_image(gray, upsample):
+    """The float32 pixels the dense check compares: the gray image at the
+    resolution SIFT ran at (enlarged by the factor `upsample`)."""
+    g = np.ascontiguousarray(gray, dtype=np.float32)
+    if upsample != 1.0:
         import cv2
-        g0 = cv2.resize(g0, (2 * g0.shape[1], 2 * g0.shape[0]), interpolation=cv2.INTER_LINEAR)
-        g1 = cv2.resize(g1, (2 * g1.shape[1], 2 * g1.shape[0]), interpolation=cv2.INTER_LINEAR)
-        xy0, xy1 = 2 * xy0, 2 * xy1
+        g = cv2.resize(g, _enlarged_size(g.shape[1], g.shape[0], upsample), interpolation=cv2.INTER_LINEAR)
+    return g
+
+
+def dense_check(g0, g1, xy0, xy1, J, e0, e1, scale0=1.0, scale1=1.0, radius=4, reach=8, tol_px=1.0, margin=0.5):
+    """Left-right dense check of `_dense_check`, image 0 -> 1 and back, of
+    the `dense_image`s g0, g1: pixels xy0, xy1 of the images map to theirs
+    by the factors scale0, scale1 (per axis; the window and the search range
+    are in their pixels, J and the unit epipolar directions e0, e1 taken as
+    they are: the two images enlarged alike)."""
+    xy0, xy1 = xy0 * scale0, xy1 * scale1
     Jinv = np.linalg.inv(np.where(np.isfinite(J), J, 0) + 1e-12 * np.eye(2))
     fwd = _dense_check(g0, g1, np.ascontiguousarray(xy0), np.ascontiguousarray(xy1),
                        np.ascontiguousarray(e1), np.ascontiguousarray(J), radius, reach, tol_px, margin)
@@ -490,7 +537,8 @@ class PairMatches:
     i0, i1 (K,) keypoint indices; points (K, 3) in camera 0's frame;
     result: the `Triangulation` of the kept matches (camera 1's frame);
     stages: {stage: matches left after it}; n_candidates (N0,) epipolar
-    candidates per keypoint of image 0; tol radians."""
+    candidates per keypoint of image 0; tol radians; verified (K,) which
+    passed every stage of the matcher (see `match`'s candidates)."""
     i0: np.ndarray
     i1: np.ndarray
     points: np.ndarray
@@ -499,6 +547,7 @@ class PairMatches:
     n_candidates: np.ndarray = None
     tol: float = 0.0
     discarded: dict = field(default_factory=dict)
+    verified: np.ndarray = None   # (K,) bool: passed every stage (all of them without `candidates`)
 
 
 def gray(img):
@@ -509,11 +558,17 @@ def gray(img):
 
 def match(f0: Features, f1: Features, cam0, cam1, R, t, *, gray0=None, gray1=None, method="l1",
           max_error=math.radians(2.0), min_parallax=math.radians(1.5), epipolar_px=2.0, ratio=None,
-          matcher="verified", max_px=1.0) -> PairMatches:
+          matcher="verified", max_px=1.0, candidates=False, rays=None, dense=None) -> PairMatches:
     """Match two images' features with their known cameras and pose (x1 = R
     x0 + t) and triangulate; see the module docstring for the stages.
     gray0, gray1: the images' gray uint8 pixels (`gray`), for the verified
-    matcher's dense check.
+    matcher's dense check; or dense: their `dense_image`s, made once per
+    image by a caller that matches many pairs (as rays: each image's
+    keypoints' `cam_rays`).
+    candidates: also return, unverified, the distinct mutual matches that
+    pass Lowe's ratio (CANDIDATE_RATIO) and meet the discard rules within
+    `epipolar_px` in both images (a track across three or more views judges
+    them by its geometry); `verified` then says which passed every stage.
     ratio: Lowe's ratio against the second-best candidate; default none
     (1.0) with "verified", whose later stages judge ambiguity by geometry
     and appearance (on the nine Middlebury scenes a ratio of 0.9 there cost
@@ -524,19 +579,29 @@ def match(f0: Features, f1: Features, cam0, cam1, R, t, *, gray0=None, gray1=Non
     ratio = (1.0 if matcher == "verified" else 0.7) if ratio is None else ratio
     R, t = np.asarray(R, float), np.asarray(t, float)
     tol = epipolar_px * 0.5 * (pixel_angle(cam0) + pixel_angle(cam1))
-    r0, r1 = cam_rays(cam0, f0.xy), cam_rays(cam1, f1.xy)
-    i0, i1, n_cand = epipolar_match(r0, r1, f0.desc, f1.desc, R, t, tol, ratio, f0.binary)
+    r0, r1 = (cam_rays(cam0, f0.xy), cam_rays(cam1, f1.xy)) if rays is None else rays
+    i0, i1, n_cand, lowe = epipolar_match(r0, r1, f0.desc, f1.desc, R, t, tol, 1.0 if candidates else ratio,
+                                          f0.binary, with_ratio=True)
+    strict = lowe < ratio
     stages = {"keypoints": [len(f0), len(f1)], "candidates": int((n_cand > 0).sum()),
-              "mutual": len(i0)}
+              "mutual": int(strict.sum())}
     res = triangulate(r0[i0], r1[i1], R, t, method, max_error=max_error, min_parallax=min_parallax)
     from .report import discarded
     disc = discarded(res.status)
-    keep = res.valid
+    keep = res.valid & strict
     X0 = (res.points - t) @ R
-    if matcher == "verified" and len(i0):
+    loose = np.zeros(len(i0), bool)
+    if (matcher == "verified" or candidates) and len(i0):
         e0 = np.linalg.norm(project(cam0, X0) - f0.xy[i0], axis=1)
         e1 = np.linalg.norm(project(cam1, res.points) - f1.xy[i1], axis=1)
-        keep &= (np.fmax(e0, e1) < max_px)
+        if candidates:   # low parallax is no fault of a match that links a track's views
+            usable = res.valid | (res.status == Status.LOW_PARALLAX)
+            loose = usable & (lowe < min(ratio, CANDIDATE_RATIO)) & (np.fmax(e0, e1) < max(max_px, epipolar_px))
+            k = np.flatnonzero(loose)
+            loose[k] = False
+            loose[k[_first_of_each(f0.xy[i0[k]], f1.xy[i1[k]])]] = True
+        if matcher == "verified":
+            keep &= (np.fmax(e0, e1) < max_px)
     stages["triangulated"] = int(keep.sum())
     if matcher == "verified" and keep.any():
         k = np.flatnonzero(keep)
@@ -556,10 +621,14 @@ def match(f0: Features, f1: Features, cam0, cam1, R, t, *, gray0=None, gray1=Non
         keep[k] = False
         keep[k[g]] = True
         stages["distinct"] = int(keep.sum())
-        if gray0 is None or gray1 is None:
-            raise ValueError('matcher="verified" needs the gray images (gray0, gray1)')
-        dense = dense_check(gray0, gray1, f0.upsampled and f1.upsampled, f0.xy[i0[k[g]]], f1.xy[i1[k[g]]],
-                            J[g], e0[g], e1[g])
+        if dense is None:
+            if gray0 is None or gray1 is None:
+                raise ValueError('matcher="verified" needs the gray images (gray0, gray1)')
+            up = dense_factor(f0, f1, cam0, cam1)
+            dense = dense_image(gray0, up), dense_image(gray1, up)
+        s0 = np.array([dense[0].shape[1] / cam0.width, dense[0].shape[0] / cam0.height])
+        s1 = np.array([dense[1].shape[1] / cam1.width, dense[1].shape[0] / cam1.height])
+        dense = dense_check(dense[0], dense[1], f0.xy[i0[k[g]]], f1.xy[i1[k[g]]], J[g], e0[g], e1[g], s0, s1)
         keep[k[g[~dense]]] = False
         stages["dense"] = int(keep.sum())
         k3 = np.flatnonzero(keep)
@@ -572,7 +641,11 @@ def match(f0: Features, f1: Features, cam0, cam1, R, t, *, gray0=None, gray1=Non
         keep[k[_first_of_each(f0.xy[i0[k]], f1.xy[i1[k]])]] = True
         stages["distinct"] = int(keep.sum())
     idx = np.flatnonzero(keep)
+    if candidates:   # one match per pixel pair, a verified one where there is
+        union = np.flatnonzero(keep | loose)
+        union = union[np.argsort(~keep[union], kind="stable")]
+        idx = np.sort(union[_first_of_each(f0.xy[i0[union]], f1.xy[i1[union]])])
+        stages["unverified"] = int((~keep[idx]).sum())
     from .twoview import Triangulation
     kept = Triangulation(res.points[idx], res.status[idx], res.errors[idx], res.parallax[idx])
-    assert (kept.status == Status.OK).all()
-    return PairMatches(i0[idx], i1[idx], X0[idx], kept, stages, n_cand, tol, disc)
+    return PairMatches(i0[idx], i1[idx], X0[idx], kept, stages, n_cand, tol, disc, keep[idx])

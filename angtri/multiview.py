@@ -11,7 +11,7 @@ from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from . import matching
 from .cameras import cam_rays, project
@@ -137,25 +137,34 @@ def _union_consistent(parent, image_of, first, nxt, a, b):
     return refused
 
 
+def flat_matches(n_keypoints, matches):
+    """(a, b, cost, verified) of `matches` (as `build_tracks` takes them) as
+    flat arrays, keypoints as global ids: the offset of the image's
+    keypoints plus the keypoint."""
+    off = np.concatenate([[0], np.cumsum(n_keypoints)]).astype(np.int64)
+    if not matches:
+        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0), np.empty(0, bool)
+    return (np.concatenate([off[m[0]] + np.asarray(m[1], np.int64) for m in matches]),
+            np.concatenate([off[m[2]] + np.asarray(m[3], np.int64) for m in matches]),
+            np.concatenate([np.asarray(m[4], float) for m in matches]),
+            np.concatenate([np.asarray(m[5], bool) if len(m) > 5 else np.ones(len(m[1]), bool) for m in matches]))
+
+
 def build_tracks(n_keypoints, matches):
     """Tracks from pairwise matches.
 
     n_keypoints: keypoints per image; matches: list of (image a, keypoints
-    (K,), image b, keypoints (K,), cost (K,)) with images as indices.
-    Matches are joined best (lowest cost) first; a join that would put two
-    keypoints of one image into a track is refused, so tracks split there.
-    Returns (ptr (T+1,), image (M,), keypoint (M,), refused): CSR tracks of
-    two or more observations, each sorted by image."""
+    (K,), image b, keypoints (K,), cost (K,)[, verified (K,)]) with images
+    as indices, or their `flat_matches`. Matches are joined verified first,
+    then lowest cost first; a join that would put two keypoints of one
+    image into a track is refused, so tracks split there. Returns (ptr
+    (T+1,), image (M,), keypoint (M,), refused, verified pairs (V, 2) of
+    global keypoint ids, each row sorted): CSR tracks of two or more
+    observations, each sorted by image."""
     off = np.concatenate([[0], np.cumsum(n_keypoints)]).astype(np.int64)
     N = int(off[-1])
-    if matches:
-        a = np.concatenate([off[i] + np.asarray(k0, np.int64) for i, k0, _, _, _ in matches])
-        b = np.concatenate([off[j] + np.asarray(k1, np.int64) for _, _, j, k1, _ in matches])
-        cost = np.concatenate([np.asarray(c, float) for *_, c in matches])
-    else:
-        a = b = np.empty(0, np.int64)
-        cost = np.empty(0)
-    order = np.argsort(cost, kind="stable")
+    a, b, cost, verified = matches if isinstance(matches, tuple) else flat_matches(n_keypoints, matches)
+    order = np.lexsort((cost, ~verified))
     image_of = np.repeat(np.arange(len(n_keypoints)), n_keypoints).astype(np.int64)
     parent = np.arange(N, dtype=np.int64)
     first = np.arange(N, dtype=np.int64)
@@ -169,7 +178,116 @@ def build_tracks(n_keypoints, matches):
     starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]]) if len(r) else np.empty(0, np.int64)
     ptr = np.append(starts, len(nodes)).astype(np.int64)
     img = image_of[nodes]
-    return ptr, img, nodes - off[img], int(refused)
+    pairs = np.sort(np.column_stack([a[verified], b[verified]]), axis=1)
+    return ptr, img, nodes - off[img], int(refused), pairs
+
+
+def third_view_confirmed(n_keypoints, a, b):
+    """(E,) bool per match (a[e], b[e]) (global keypoint ids, as
+    `flat_matches` gives them): whether a third image's keypoint is matched
+    to both of its keypoints (the three form a triangle of matches, each
+    pair within its own epipolar band, so one 3D point explains all three)."""
+    N = int(np.sum(n_keypoints))
+    u, v = np.concatenate([a, b]), np.concatenate([b, a])   # both directions
+    order = np.lexsort((v, u))
+    u, v = u[order], v[order]
+    ptr = np.searchsorted(u, np.arange(N + 1))
+    out = np.zeros(len(a), np.bool_)
+    _triangles(a, b, ptr, v, out)
+    return out
+
+
+def extend_tracks(scene, X, tracks, pairs, features, used, radius_px, cancelled=None):
+    """Observations to add to the tracks `tracks` (indices) of `scene`, whose
+    points are X (T, 3): each track's point projected into the images paired
+    with one of its own (`pairs`, image row pairs) that it lacks, and the
+    nearest free keypoint there (`used` (N,) bool over global keypoint ids)
+    within `radius_px` taken where its descriptor is as close to the
+    track's mean descriptor as the track's own observations are (within the
+    95th percentile of their distances to their tracks' means, over all the
+    tracks given). features: an `io.h5.FeatureStore`. Returns (track (E,),
+    image row (E,), keypoint (E,)), at most one per track and image."""
+    from scipy.spatial import cKDTree
+    from .cameras import project, to_cam
+    from .control import checkpoint
+    I = scene.num_images
+    partners = [set() for _ in range(I)]
+    for a, b in pairs:
+        partners[a].add(b)
+        partners[b].add(a)
+    tracks = np.asarray(tracks, np.int64)
+    sel = np.zeros(scene.num_points, bool)
+    sel[tracks] = True
+    rows = np.flatnonzero(sel[scene.track_of])
+    t_of, im_of, kp_of = scene.track_of[rows], scene.track_image[rows], scene.track_kp[rows]
+    # each track's mean descriptor, and how far its own observations lie from it
+    mean = np.zeros((scene.num_points, 128), np.float32)
+    descs = {}
+    for j in range(I):
+        r = np.flatnonzero(im_of == j)
+        if len(r):
+            d = features.get(scene.names[j]).desc[kp_of[r]].astype(np.float32)
+            descs[j] = (r, d)
+            np.add.at(mean, t_of[r], d)
+    mean /= np.maximum(np.bincount(t_of, minlength=scene.num_points), 1)[:, None]
+    spread = np.empty(len(rows), np.float32)
+    for j, (r, d) in descs.items():
+        spread[r] = np.linalg.norm(d - mean[t_of[r]], axis=1)
+    if not len(spread):
+        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.int64)
+    tau = float(np.percentile(spread, 95))
+    out_t, out_i, out_k = [], [], []
+    off = scene.kp_ptr
+    for j in range(I):
+        checkpoint(cancelled)
+        near = np.zeros(I, bool)
+        near[list(partners[j])] = True
+        cand = np.unique(t_of[near[im_of]])
+        has = np.unique(t_of[im_of == j])
+        cand = np.setdiff1d(cand, has, assume_unique=True)
+        if not len(cand) or scene.kp_ptr[j + 1] == scene.kp_ptr[j]:
+            continue
+        cam = scene.camera(j)
+        uv = project(cam, to_cam(scene, X[cand], np.full(len(cand), j)))
+        ok = np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= cam.width) & \
+            (uv[:, 1] <= cam.height)
+        cand, uv = cand[ok], uv[ok]
+        if not len(cand):
+            continue
+        f = features.get(scene.names[j])
+        dist, k = cKDTree(f.xy).query(uv, distance_upper_bound=radius_px)
+        found = np.flatnonzero(np.isfinite(dist))
+        found = found[np.argsort(dist[found], kind="stable")]   # the closest first, for a keypoint two want
+        cand, k = cand[found], k[found]
+        free = ~used[off[j] + k]
+        cand, k = cand[free], k[free]
+        close = np.linalg.norm(f.desc[k].astype(np.float32) - mean[cand], axis=1) <= tau
+        cand, k = cand[close], k[close]
+        _, first = np.unique(k, return_index=True)   # a keypoint to one track
+        cand, k = cand[first], k[first]
+        used[off[j] + k] = True
+        out_t.append(cand)
+        out_i.append(np.full(len(cand), j, np.int64))
+        out_k.append(k.astype(np.int64))
+    if not out_t:
+        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.int64)
+    return np.concatenate(out_t), np.concatenate(out_i), np.concatenate(out_k)
+
+
+@njit(cache=True, parallel=True)
+def _triangles(a, b, ptr, nb, out):
+    """out[e]: the sorted neighbour lists nb[ptr[x]:ptr[x+1]] of a[e] and b[e] share a node."""
+    for e in prange(len(a)):
+        i, j = ptr[a[e]], ptr[b[e]]
+        ie, je = ptr[a[e] + 1], ptr[b[e] + 1]
+        while i < ie and j < je:
+            if nb[i] == nb[j]:
+                out[e] = True
+                break
+            if nb[i] < nb[j]:
+                i += 1
+            else:
+                j += 1
 
 
 @njit(cache=True)
@@ -183,85 +301,108 @@ def _roots(parent):
 # --- features and matches over a scene -----------------------------------------------------
 
 class ImageCache:
-    """The gray images of a scene's rows, loaded on demand (`images.load`:
-    checked against each camera), the `size` most recent kept."""
+    """What matching an image's pairs needs, per image row, made on demand
+    and kept for the `size` most recently used: its gray pixels for the
+    dense check (`matching.dense_image`), and with a feature store its
+    features and their rays. Safe to use from several threads."""
 
-    def __init__(self, scene, paths, size=8):
-        self.scene, self.paths, self.size, self.items = scene, paths, size, OrderedDict()
+    def __init__(self, scene, paths, features=None, size=16):
+        import threading
+        self.scene, self.paths, self.store, self.size = scene, paths, features, size
+        self.items, self.lock = OrderedDict(), threading.RLock()   # rays() takes features() inside
 
     def bgr(self, row):
         from .images import load
         return load(self.paths[row], self.scene.camera(row))
 
-    def gray(self, row):
-        if row in self.items:
-            self.items.move_to_end(row)
-            return self.items[row]
-        g = matching.gray(self.bgr(row))
-        self.items[row] = g
-        if len(self.items) > self.size:
-            self.items.popitem(last=False)
-        return g
+    def _get(self, key, make):
+        with self.lock:
+            if key in self.items:
+                self.items.move_to_end(key)
+                return self.items[key]
+            value = self.items[key] = make()
+            if len(self.items) > self.size:
+                self.items.popitem(last=False)
+            return value
+
+    def dense(self, row, upsample):
+        return self._get(("dense", row, upsample),
+                         lambda: matching.dense_image(matching.gray(self.bgr(row)), upsample))
+
+    def features(self, row):
+        return self._get(("features", row), lambda: self.store.get(self.scene.names[row]))
+
+    def rays(self, row):
+        return self._get(("rays", row), lambda: cam_rays(self.scene.camera(row), self.features(row).xy))
 
 
 def extract(scene, images: ImageCache, store, *, features="sift", max_features=None, progress=None,
-            cancelled=None):
+            cancelled=None, threads=2):
     """Features of every image row of `scene` into `store` (an
-    `io.h5.FeatureStore`), those it already holds skipped. Returns the
-    number of keypoints per row."""
+    `io.h5.FeatureStore`), those it already holds skipped; `threads`
+    images at a time (OpenCV's detectors release the GIL and run on one
+    core each). Returns the number of keypoints per row."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def work(row):
+        img = images.bgr(row)
+        return matching.features(img, features, max_features), (img.shape[1], img.shape[0])
     stage = Stage(progress, cancelled, "features", scene.num_images)
-    n = []
-    for row, name in enumerate(scene.names):
-        if name not in store:
-            img = images.bgr(row)
-            store.put(name, matching.features(img, features, max_features), (img.shape[1], img.shape[0]))
-        n.append(store.count(name))
-        stage.step()
+    todo = [row for row, name in enumerate(scene.names) if name not in store]
+    with ThreadPoolExecutor(threads, thread_name_prefix="angtri-features") as pool:
+        try:
+            for row, (f, size) in zip(todo, pool.map(work, todo)):
+                store.put(scene.names[row], f, size)
+                stage.step()
+        finally:
+            pool.shutdown(cancel_futures=True)
     store.flush()
-    return n
+    return [store.count(name) for name in scene.names]
 
 
-def match_pairs(scene, pairs, images: ImageCache, features, store, *, method, max_error, min_parallax,
-                epipolar_px, ratio, matcher, progress=None, cancelled=None, cache_size=16):
+def match_pairs(scene, pairs, images: ImageCache, store, *, method, max_error, min_parallax, epipolar_px, ratio,
+                matcher, candidates=True, progress=None, cancelled=None, threads=2):
     """Match the image row pairs `pairs` with their known relative poses
-    (`matching.match`) into `store` (an `io.h5.MatchStore`), those it
-    already holds skipped. features: an `io.h5.FeatureStore`. Returns
-    ([(a, i0, b, i1, error)] per pair with matches, {stage: matches summed
-    over the pairs})."""
+    (`matching.match`, with its unverified candidates) into `store` (an
+    `io.h5.MatchStore`), those it already holds skipped; `threads` pairs at
+    a time (the kernels release the GIL). images: an ImageCache with the
+    feature store. Returns ([(a, i0, b, i1, error, verified)] per pair with
+    matches, {stage: matches summed over the pairs})."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def work(pair):
+        a, b = pair
+        fa, fb = images.features(a), images.features(b)
+        if not np.linalg.norm(scene.centres[a] - scene.centres[b]) > 0:   # one centre: nothing to triangulate
+            return len(fa), np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0), np.empty(0, bool), {}
+        (Ra, ta), (Rb, tb) = scene.pose(a), scene.pose(b)
+        R = Rb @ Ra.T
+        up = matching.dense_factor(fa, fb, scene.camera(a), scene.camera(b))
+        m = matching.match(fa, fb, scene.camera(a), scene.camera(b), R, tb - R @ ta,
+                           rays=(images.rays(a), images.rays(b)),
+                           dense=(images.dense(a, up), images.dense(b, up)) if matcher == "verified" else None,
+                           method=method, max_error=max_error, min_parallax=min_parallax, epipolar_px=epipolar_px,
+                           ratio=ratio, matcher=matcher, candidates=candidates)
+        return (len(fa), m.i0, m.i1, m.result.errors.sum(1), m.verified,
+                {k: int(v) for k, v in m.stages.items() if k != "keypoints"})
+
     stage = Stage(progress, cancelled, "matching", len(pairs))
-    feats = OrderedDict()
-
-    def feature(row):
-        if row in feats:
-            feats.move_to_end(row)
-            return feats[row]
-        f = feats[row] = features.get(scene.names[row])
-        if len(feats) > cache_size:
-            feats.popitem(last=False)
-        return f
-
+    todo = [p for p in pairs if (scene.names[p[0]], scene.names[p[1]]) not in store]
+    with ThreadPoolExecutor(threads, thread_name_prefix="angtri-match") as pool:
+        try:
+            for pair, out in zip(todo, pool.map(work, todo)):
+                store.put((scene.names[pair[0]], scene.names[pair[1]]), *out)
+                stage.step()
+        finally:
+            pool.shutdown(cancel_futures=True)
     found, stages = [], {}
     for a, b in pairs:
-        key = (scene.names[a], scene.names[b])
-        if key not in store:
-            (Ra, ta), (Rb, tb) = scene.pose(a), scene.pose(b)
-            if np.linalg.norm(scene.centres[a] - scene.centres[b]) > 0:   # one centre: nothing to triangulate
-                R = Rb @ Ra.T
-                m = matching.match(feature(a), feature(b), scene.camera(a), scene.camera(b), R, tb - R @ ta,
-                                   gray0=images.gray(a) if matcher == "verified" else None,
-                                   gray1=images.gray(b) if matcher == "verified" else None,
-                                   method=method, max_error=max_error, min_parallax=min_parallax,
-                                   epipolar_px=epipolar_px, ratio=ratio, matcher=matcher)
-                store.put(key, len(feature(a)), m.i0, m.i1, m.result.errors.sum(1),
-                          {k: int(v) for k, v in m.stages.items() if k != "keypoints"})
-            else:
-                store.put(key, features.count(scene.names[a]), np.empty(0, np.int64), np.empty(0, np.int64),
-                          np.empty(0))
-        i0, i1, err, st = store.get(key)
+        i0, i1, err, verified, st = store.get((scene.names[a], scene.names[b]))
         for k, v in st.items():
             stages[k] = stages.get(k, 0) + v
         if len(i0):
-            found.append((a, i0, b, i1, err))
-        stage.step()
+            found.append((a, i0, b, i1, err, verified))
+    stage.done = len(pairs) - 1
+    stage.step()
     store.flush()
     return found, stages

@@ -20,7 +20,7 @@ from .twoview import Status
 # observations over the pixel bound are dropped)
 REASONS = {int(Status.BEHIND): "behind_camera", int(Status.LARGE_ERROR): "large_error",
            int(Status.LOW_PARALLAX): "low_parallax", int(Status.DEGENERATE): "degenerate",
-           -1: "too_short", -2: "few_inliers", -3: "large_reprojection_error"}
+           -1: "too_short", -2: "few_inliers", -3: "large_reprojection_error", -4: "two_views_unverified"}
 
 
 def discarded(codes):

@@ -113,8 +113,8 @@ def _matcher_options(p):
                    "(angtri 0.1)")
     p.add_argument("--max-features", type=_positive_int, default=None, metavar="N",
                    help="keypoints per image, strongest first (default: 32768 for SIFT, 8192 "
-                   "otherwise). SIFT runs on the image upsampled x2 when its longer side is under "
-                   "1600 px and it is sharp enough to hold finer detail")
+                   "otherwise). SIFT runs on the image enlarged to a longer side of 1600 px, by at "
+                   "most x2 (finer, more repeatable keypoints on small images)")
     p.add_argument("--epipolar-px", type=_positive_float, default=2.0, metavar="PX",
                    help="matching tolerance: how far (in pixels at the image centre) a ray may "
                    "be moved to meet the other's epipolar plane (default: 2)")

@@ -19,13 +19,13 @@ def test_tracks_never_hold_two_keypoints_of_one_image():
     # images 0, 1, 2; a0-b0 and b0-c0 are good, a1-c0 (worse) would put a0
     # and a1 into one track: refused, the track splits there.
     matches = [(0, [0], 1, [0], [0.1]), (1, [0], 2, [0], [0.2]), (0, [1], 2, [0], [0.9])]
-    ptr, img, kp, refused = build_tracks([2, 1, 1], matches)
+    ptr, img, kp, refused, _ = build_tracks([2, 1, 1], matches)
     assert refused == 1
     tracks = {tuple(zip(img[ptr[k]:ptr[k + 1]], kp[ptr[k]:ptr[k + 1]])) for k in range(len(ptr) - 1)}
     assert tracks == {((0, 0), (1, 0), (2, 0))}
     # the same matches, the bad one first: it wins, the later clash is refused
     matches[2] = (0, [1], 2, [0], [0.0])
-    ptr, img, kp, refused = build_tracks([2, 1, 1], matches)
+    ptr, img, kp, refused, _ = build_tracks([2, 1, 1], matches)
     tracks = {tuple(zip(img[ptr[k]:ptr[k + 1]], kp[ptr[k]:ptr[k + 1]])) for k in range(len(ptr) - 1)}
     assert refused == 1 and tracks == {((0, 1), (2, 0)), ((0, 0), (1, 0))}
 

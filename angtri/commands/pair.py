@@ -224,7 +224,7 @@ def compute(inputs: PairInputs, *, method="l1", features="sift", max_features=No
                          "matches (wrong pose or camera? try a larger --epipolar-px)")
     options = dict(method=method, features=features, max_features=max_features, max_error=max_error,
                    min_parallax=min_parallax, epipolar_px=epipolar_px, ratio=ratio, matcher=matcher,
-                   epipolar_tol_deg=math.degrees(m.tol), upsampled=[f0.upsampled, f1.upsampled])
+                   epipolar_tol_deg=math.degrees(m.tol), upsample=[f0.upsample, f1.upsample])
     return PairResult(inputs, (f0, f1), m, pts, rgb, reproj, options, _pose_warnings(m.stages, m.n_candidates),
                       timing)
 
@@ -311,7 +311,7 @@ def _report_page(result, rep, path):
     err = m.result.errors * DEG
     rows = [("method", rep["method"]), ("images", f"{inp.names[0]} · {inp.names[1]}"),
             ("features", f"{o['features']}: {len(f0)} / {len(f1)} keypoints"
-                         + (" (SIFT on the image upsampled x2)" if f0.upsampled else "")),
+                         + (f" (SIFT on the images enlarged x{f0.upsample:.3g})" if f0.upsample != 1 else "")),
             ("matcher", f"{o['matcher']}, epipolar tolerance {o['epipolar_tol_deg']:.3g}°"),
             ("matches by stage", " → ".join(f"{k} {v}" for k, v in m.stages.items() if k != "keypoints")),
             ("kept", f"{c['kept']} ({100 * c['kept'] / max(c['candidate_matches'], 1):.1f}% of the mutual matches)"),

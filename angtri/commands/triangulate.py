@@ -15,18 +15,19 @@ pixel bound).
 import math
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .. import export, images as _images, multiview, report
+from .. import export, images as _images, matching, multiview, report
 from ..cameras import track_rays
 from ..control import Stage, checkpoint
 from ..io import colmap, h5
 from ..io.colmap import ModelError
 from ..scene import Scene, csr
-from ..tracks import TrackResult, per_track_mean, refine_mode, retriangulate_tracks
+from ..tracks import UNVERIFIED, TrackResult, concat, per_track_mean, refine_mode, retriangulate_tracks, subset
 
 DEG = 180.0 / math.pi
 
@@ -98,47 +99,36 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
             raise ModelError(f"{unknown[0]!r} is not a posed image")
         pair_rows = sorted({(min(pos[a], pos[b]), max(pos[a], pos[b])) for a, b in pairs if a != b})
         how = f"{len(pair_rows)} pairs given"
-    settings = dict(features=features, max_features=max_features)
+    own_features, own_matches = matching.cache_settings()
+    settings = dict(features=features, max_features=max_features, **own_features)
     match_settings = dict(settings, method=method, max_error=max_error, min_parallax=min_parallax,
-                          epipolar_px=epipolar_px, ratio=ratio, matcher=matcher)
-    cache_dir = tempfile.TemporaryDirectory(prefix="angtri-cache-") if cache is None else None
-    folder = Path(cache_dir.name) if cache_dir is not None else Path(cache)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        image_cache = multiview.ImageCache(scene, paths)
-        with h5.FeatureStore(folder / "features.h5", settings) as fs:
-            t0 = time.perf_counter()
-            n_kp = multiview.extract(scene, image_cache, fs, features=features, max_features=max_features,
-                                     progress=progress, cancelled=cancelled)
-            timing["features"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            with h5.MatchStore(folder / "matches.h5", match_settings) as ms:
-                found, stages = multiview.match_pairs(
-                    scene, pair_rows, image_cache, fs, ms, method=method, max_error=max_error,
-                    min_parallax=min_parallax, epipolar_px=epipolar_px, ratio=ratio, matcher=matcher,
-                    progress=progress, cancelled=cancelled)
-            timing["match"] = time.perf_counter() - t0
-            keypoints = [fs.get(name).xy for name in scene.names]
-    finally:
-        if cache_dir is not None:
-            cache_dir.cleanup()
-
-    checkpoint(cancelled)
-    t0 = time.perf_counter()
-    ptr, img, kp, refused = multiview.build_tracks(n_kp, found)
-    T = len(ptr) - 1
-    built = scene.with_keypoints(keypoints).with_points(
-        np.arange(1, T + 1, dtype=np.uint64), np.full((T, 3), np.nan), np.zeros((T, 3), np.uint8),
-        np.zeros(T), ptr, img, kp)
-    timing["tracks"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    rays = track_rays(built)
-    tr = retriangulate_tracks(built, rays, method=method, max_error=max_error, min_parallax=min_parallax,
-                              max_pairs=max_pairs, refine=refine, max_reproj_error=max_reproj_error,
-                              min_track_length=min_track_length, progress=progress, cancelled=cancelled)
-    timing["triangulate"] = time.perf_counter() - t0
-    timing.update({f"triangulate.{k}": v for k, v in tr.timing_s.items()})
+                          epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, **own_matches)
+    with _stores(cache, settings, match_settings) as (fs, ms):
+        image_cache = multiview.ImageCache(scene, paths, fs)
+        t0 = time.perf_counter()
+        n_kp = multiview.extract(scene, image_cache, fs, features=features, max_features=max_features,
+                                 progress=progress, cancelled=cancelled)
+        timing["features"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        found, stages = multiview.match_pairs(
+            scene, pair_rows, image_cache, ms, method=method, max_error=max_error, min_parallax=min_parallax,
+            epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, progress=progress, cancelled=cancelled)
+        timing["match"] = time.perf_counter() - t0
+        checkpoint(cancelled)
+        t0 = time.perf_counter()
+        with_kp = scene.with_keypoints([fs.get(name).xy for name in scene.names])
+        # a match joins tracks where it passed every stage of the matcher, or
+        # where a third image's keypoint confirms it
+        a, b, cost, ver = multiview.flat_matches(n_kp, found)
+        ok = ver | multiview.third_view_confirmed(n_kp, a, b)
+        stages["third_view_confirmed"] = int(ok.sum())
+        timing["tracks"] = time.perf_counter() - t0
+        built, tr, refused = _points_in_rounds(
+            with_kp, n_kp, (a[ok], b[ok], cost[ok], ver[ok]), pair_rows, fs, progress, cancelled, timing,
+            method=method, max_error=max_error, min_parallax=min_parallax, max_pairs=max_pairs, refine=refine,
+            max_reproj_error=max_reproj_error, min_track_length=min_track_length, radius_px=epipolar_px,
+            outlier_ratio=OUTLIER_RATIO if max_reproj_error is not None else None)
+    T = built.num_points
     if not tr.kept.any():
         raise ModelError(f"no point survived: {sum(n_kp)} keypoints, {stages.get('depth_support', stages.get('mutual', 0))} "
                          f"matches over {len(pair_rows)} pairs (wrong poses or cameras?)")
@@ -164,6 +154,137 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
                    cache=None if cache is None else str(cache))
     return Triangulated(scene, built, out, tr, reproj, mean_ang[kept], tr.parallax[kept], pair_rows, how,
                         stages, refused, options, timing)
+
+
+ROUNDS = 3   # tracks built again from the matches of the keypoints no point took
+# Tracks built from matches may hold another point's keypoint (a wrong match
+# within the epipolar band): an observation more than this many times its
+# track's median error is dropped (`retriangulate_tracks`' outlier_ratio).
+OUTLIER_RATIO = 3.0
+
+
+@contextmanager
+def _stores(cache, feature_settings, match_settings):
+    """(features.h5, matches.h5) stores in the folder `cache`, or in a
+    temporary one removed afterwards."""
+    tmp = tempfile.TemporaryDirectory(prefix="angtri-cache-") if cache is None else None
+    folder = Path(tmp.name if tmp is not None else cache)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with h5.FeatureStore(folder / "features.h5", feature_settings) as fs, \
+                h5.MatchStore(folder / "matches.h5", match_settings) as ms:
+            yield fs, ms
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+
+
+def _points_in_rounds(scene, n_kp, matches, pairs, features, progress, cancelled, timing, radius_px, **options):
+    """Tracks from the matches, retriangulated (`retriangulate_tracks`), in
+    rounds: a wrong match that joined two points' tracks leaves one of them
+    as outliers, and their keypoints' matches make tracks again in the next
+    round. Then each point (and each two-view point that lacked a verified
+    match) looks for its keypoint in the images paired with its own
+    (`multiview.extend_tracks`), and those tracks are retriangulated again.
+    Returns (the scene with every track, their TrackResult, joins refused)."""
+    a, b, cost, ver = matches
+    used = np.zeros(int(np.sum(n_kp)), bool)
+    parts, results, refused, verified_pairs, unverified_points = [], [], 0, [], []
+    for rnd in range(ROUNDS):
+        free = ~used[a] & ~used[b]
+        if not free.any():
+            break
+        t0 = time.perf_counter()
+        ptr, img, kp, r, verified = multiview.build_tracks(n_kp, (a[free], b[free], cost[free], ver[free]))
+        refused += r
+        verified_pairs.append(verified)
+        T = len(ptr) - 1
+        if T == 0:
+            break
+        built = _with_tracks(scene, ptr, img, kp)
+        timing["tracks"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        tr = retriangulate_tracks(built, track_rays(built), progress=progress, cancelled=cancelled, **options)
+        unverified_points.append(_two_views_verified(built, tr, np.concatenate(verified_pairs)))
+        timing["triangulate"] = timing.get("triangulate", 0.0) + time.perf_counter() - t0
+        used[(built.kp_ptr[built.track_image] + built.track_kp)[tr.inlier]] = True
+        parts.append(built)
+        results.append(tr)
+        if not tr.kept.any():
+            break
+    built, tr = _joined(scene, parts), concat(results)
+    X = np.where(np.isnan(tr.points), np.concatenate(unverified_points), tr.points)
+    # the kept points, and the two-view ones without a verified match whose
+    # keypoints no kept point (nor an earlier such one) has taken
+    targets = np.isfinite(X).all(1)
+    rows = targets[built.track_of] & (tr.inlier | ~tr.kept[built.track_of])   # their inliers
+    gid = built.kp_ptr[built.track_image] + built.track_kp
+    taken = np.zeros(len(used), np.int64)
+    taken[gid[tr.inlier]] = 1
+    for k in np.flatnonzero(targets & ~tr.kept):
+        g = gid[built.track_ptr[k]:built.track_ptr[k + 1]]
+        if taken[g].any():
+            targets[k] = False
+        else:
+            taken[g] = 1
+    rows &= targets[built.track_of]
+    if targets.any():
+        t0 = time.perf_counter()
+        used[gid[rows]] = True
+        base = built.subset_tracks(targets, rows)
+        add_t, add_i, add_k = multiview.extend_tracks(base, X[targets], np.arange(base.num_points), pairs,
+                                                      features, used, radius_px, cancelled)
+        track = np.concatenate([base.track_of, add_t])
+        order = np.lexsort((np.concatenate([base.track_image, add_i]), track))
+        ext = _with_tracks(scene, csr(np.bincount(track, minlength=base.num_points)),
+                           np.concatenate([base.track_image, add_i])[order], np.concatenate([base.track_kp, add_k])[order])
+        timing["extend"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        tr_ext = retriangulate_tracks(ext, track_rays(ext), progress=progress, cancelled=cancelled, **options)
+        _two_views_verified(ext, tr_ext, np.concatenate(verified_pairs))
+        timing["triangulate"] += time.perf_counter() - t0
+        rest = ~targets
+        built = _joined(scene, [ext, built.subset_tracks(rest)])
+        tr = concat([tr_ext, subset(tr, _joined(scene, parts), rest)])
+    timing.update({f"triangulate.{k}": v for k, v in tr.timing_s.items()})
+    return built, tr, refused
+
+
+def _with_tracks(scene, ptr, img, kp):
+    T = len(ptr) - 1
+    return scene.with_points(np.arange(1, T + 1, dtype=np.uint64), np.full((T, 3), np.nan), np.zeros((T, 3), np.uint8),
+                             np.zeros(T), ptr, img, kp)
+
+
+def _joined(scene, parts):
+    """One scene of the tracks of several (all of `scene`'s cameras and images)."""
+    ptrs = [p.track_ptr for p in parts]
+    off = np.cumsum([0] + [p[-1] for p in ptrs[:-1]])
+    ptr = np.concatenate([[0]] + [p[1:] + o for p, o in zip(ptrs, off)]).astype(np.int64)
+    return _with_tracks(scene, ptr, np.concatenate([p.track_image for p in parts]),
+                        np.concatenate([p.track_kp for p in parts]))
+
+
+def _two_views_verified(built, tr, verified):
+    """A point seen in two views only must rest on a match that passed every
+    stage of the matcher; one seen in three or more is confirmed by its
+    geometry across the views (every inlier within the discard rules and
+    the pixel bound). Drops, in place, the kept two-view points whose match
+    was a candidate only; returns their points (NaN for every other track)."""
+    two = tr.kept & (tr.n_inliers == 2)
+    rows = np.flatnonzero(tr.inlier & two[built.track_of])   # two rows per such track, in track order
+    g = np.sort((built.kp_ptr[built.track_image[rows]] + built.track_kp[rows]).reshape(-1, 2), axis=1)
+    n = np.int64(len(built.kp_xy))
+    ok = np.isin(g[:, 0] * n + g[:, 1], verified[:, 0] * n + verified[:, 1])
+    drop = np.flatnonzero(two)[~ok]
+    X = np.full_like(tr.points, np.nan)
+    X[drop] = tr.points[drop]
+    tr.kept[drop] = False
+    tr.reasons[drop] = UNVERIFIED
+    tr.inlier &= tr.kept[built.track_of]
+    tr.points[drop] = np.nan
+    tr.n_inliers[drop] = 0
+    return X
 
 
 # --- outputs ------------------------------------------------------------------------------------

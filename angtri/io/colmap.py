@@ -852,8 +852,11 @@ def _points3D_bin(scene):
 
 def write_model(scene: Scene, folder):
     """Write `scene` as a binary COLMAP model (cameras, images, points3D,
-    rigs and frames) into the existing folder `folder`."""
+    rigs and frames) into the existing folder `folder`. ValueError where a
+    keypoint is in two tracks (a model COLMAP refuses)."""
     folder = Path(folder)
+    if (np.bincount(scene.kp_ptr[scene.track_image] + scene.track_kp, minlength=len(scene.kp_xy)) > 1).any():
+        raise ValueError("a keypoint is in two tracks: not a valid COLMAP model")
     (folder / "cameras.bin").write_bytes(_cameras_bin(scene.cameras))
     _write_images_bin(folder / "images.bin", scene)
     _points3D_bin(scene).tofile(folder / "points3D.bin")

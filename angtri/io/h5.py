@@ -4,11 +4,14 @@ features.h5: one group per image name holding `keypoints` (N, 2) float64
 in hloc's pixel convention (the centre of the top-left pixel at (0, 0): a
 COLMAP pixel minus 0.5), `descriptors` (D, N) uint8, `scores` (N,) float32,
 `image_size` (2,) (width, height), and angtri's `angles` (N,) and `scales`
-(N,) float64 and attributes `upsampled`, `binary`.
+(N,) float64 and attributes `upsample` (the factor the image was
+enlarged by for the detector), `binary`.
 matches.h5: one group per pair `name0/name1` ("/" in a name as "-", as
 hloc) holding `matches0` (N0,) int32 (-1: no match) and `matching_scores0`
 (N0,) float64 (angtri: minus the match's angular error in radians), and
-attribute `stages` (JSON: matches left after each stage of the matcher).
+`verified0` (N0,) bool (the match passed every stage of the matcher, not
+only its geometry), and attribute `stages` (JSON: matches left after each
+stage of the matcher).
 Each file records the settings it was made with (`settings`, JSON); a file
 made with other settings is not reused.
 """
@@ -28,8 +31,9 @@ def pair_key(name0, name1):
 class _Store:
     def __init__(self, path, settings):
         import h5py
+        from .. import __version__
         self.path = Path(path)
-        self.settings = json.dumps(settings, sort_keys=True)
+        self.settings = json.dumps(dict(settings, angtri=__version__), sort_keys=True)
         mode = "a"
         if self.path.is_file():
             try:
@@ -71,13 +75,13 @@ class FeatureStore(_Store):
         g.create_dataset("image_size", data=np.array(size, np.int64))
         g.create_dataset("angles", data=f.angle)
         g.create_dataset("scales", data=f.scale)
-        g.attrs["upsampled"], g.attrs["binary"] = bool(f.upsampled), bool(f.binary)
+        g.attrs["upsample"], g.attrs["binary"] = float(f.upsample), bool(f.binary)
         g.attrs["complete"] = True   # last: a group cut off by a crash is redone
 
     def get(self, name) -> Features:
         g = self.file[name]
         return Features(g["keypoints"][()] + 0.5, np.ascontiguousarray(g["descriptors"][()].T),
-                        g["angles"][()], g["scales"][()], bool(g.attrs["binary"]), bool(g.attrs["upsampled"]))
+                        g["angles"][()], g["scales"][()], bool(g.attrs["binary"]), float(g.attrs["upsample"]))
 
     def count(self, name):
         return len(self.file[name]["keypoints"])
@@ -90,7 +94,7 @@ class MatchStore(_Store):
         g = self.file.get(pair_key(*pair))
         return g is not None and "matches0" in g and g.attrs.get("complete", False)
 
-    def put(self, pair, n0, i0, i1, error, stages=None):
+    def put(self, pair, n0, i0, i1, error, verified=None, stages=None):
         key = pair_key(*pair)
         if key in self.file:
             del self.file[key]
@@ -101,13 +105,18 @@ class MatchStore(_Store):
         g = self.file.create_group(key)
         g.create_dataset("matches0", data=m)
         g.create_dataset("matching_scores0", data=s)
+        v = np.zeros(n0, bool)
+        v[i0] = True if verified is None else verified
+        g.create_dataset("verified0", data=v)
         g.attrs["stages"] = json.dumps(stages or {})
         g.attrs["complete"] = True
 
     def get(self, pair):
-        """(i0, i1, error, stages) of a pair's matches: keypoint indices,
-        angular errors, the matches left after each stage of the matcher."""
+        """(i0, i1, error, verified, stages) of a pair's matches: keypoint
+        indices, angular errors, whether each passed every stage of the
+        matcher, the matches left after each stage."""
         g = self.file[pair_key(*pair)]
         m = g["matches0"][()]
         i0 = np.flatnonzero(m >= 0)
-        return i0, m[i0].astype(np.int64), -g["matching_scores0"][()][i0], json.loads(g.attrs["stages"])
+        return (i0, m[i0].astype(np.int64), -g["matching_scores0"][()][i0], g["verified0"][()][i0],
+                json.loads(g.attrs["stages"]))

@@ -24,11 +24,13 @@ METHODS_NORM = {"l1": 0, "l2": 1, "midpoint": 1, "linf": 2}   # the scoring norm
 REFINE_MODES = ("angular", "reprojection", "none")
 HYPOTHESES_PER_CHUNK = 2_000_000   # bounds the memory of the pairwise stage
 PIXEL_ROUNDS = 3                   # refinements after observations over the pixel bound are dropped
+OUTLIER_FLOOR_PX = 1.5             # `outlier_ratio` never drops an observation within this (pixels)
 
 # Track-level discard reasons beyond the two-view `Status` codes (report.REASONS names them).
 TOO_SHORT = -1        # fewer than two observations
 FEW_INLIERS = -2      # fewer inliers than the minimum track length
 REPROJECTION = -3     # fewer than that once observations over the pixel bound are dropped
+UNVERIFIED = -4       # two views only, on a match that passed the matcher's geometry only (triangulate)
 
 
 def refine_mode(refine):
@@ -48,6 +50,14 @@ def _track_errors(X, ptr, dirs, centres, out):
     for k in prange(len(ptr) - 1):
         for o in range(ptr[k], ptr[k + 1]):
             out[o] = ray_error(X[k], dirs[o], centres[o])
+
+
+@njit(parallel=True, cache=True)
+def _median_inlier(values, ptr, inlier, out):
+    """out[k]: the median of values over track k's inliers (NaN without)."""
+    for k in prange(len(ptr) - 1):
+        v = values[ptr[k]:ptr[k + 1]][inlier[ptr[k]:ptr[k + 1]]]
+        out[k] = np.median(v) if len(v) else np.nan
 
 
 def track_errors(X, ptr, rays: TrackRays):
@@ -97,6 +107,29 @@ class TrackResult:
     timing_s: dict = field(default_factory=dict)
 
 
+def concat(results):
+    """One TrackResult of the tracks of several, in their order."""
+    first = results[0]
+    cat = {f: np.concatenate([getattr(r, f) for r in results]) for f in
+           ("kept", "points", "inlier", "errors", "parallax", "reasons", "pairwise_points", "n_inliers")}
+    reproj = None if first.reproj is None else np.concatenate([r.reproj for r in results])
+    timing = {}
+    for r in results:
+        for k, v in r.timing_s.items():
+            timing[k] = timing.get(k, 0.0) + v
+    return TrackResult(reproj=reproj, dropped_reproj=sum(r.dropped_reproj for r in results), timing_s=timing, **cat)
+
+
+def subset(result, scene, keep):
+    """The TrackResult of the tracks `keep` (bool (T,)) of `scene`'s."""
+    rows = keep[scene.track_of]
+    per_track = {f: getattr(result, f)[keep] for f in ("kept", "points", "parallax", "reasons", "pairwise_points",
+                                                        "n_inliers")}
+    per_obs = {f: getattr(result, f)[rows] for f in ("inlier", "errors")}
+    return TrackResult(reproj=None if result.reproj is None else result.reproj[rows],
+                       dropped_reproj=result.dropped_reproj, timing_s=dict(result.timing_s), **per_track, **per_obs)
+
+
 def _polish(scene, rays, X0, inlier, refine, norm, eps, metric, points, errors):
     """Refine, from X0, the tracks that have two or more of `inlier`, into
     points and errors (both in place); the others are left as they are."""
@@ -118,8 +151,8 @@ def _polish(scene, rays, X0, inlier, refine, norm, eps, metric, points, errors):
 
 def retriangulate_tracks(scene: Scene, rays: TrackRays = None, *, method="l1",
                          max_error=math.radians(2.0), min_parallax=math.radians(1.5), max_pairs=10,
-                         refine="angular", max_reproj_error=None, min_track_length=2, metric=None,
-                         progress=None, cancelled=None) -> TrackResult:
+                         refine="angular", max_reproj_error=None, outlier_ratio=None, min_track_length=2,
+                         metric=None, progress=None, cancelled=None) -> TrackResult:
     """Retriangulate every track of `scene` from its best two-view hypothesis.
 
     - Hypotheses: up to `max_pairs` pairs per track, widest parallax first,
@@ -142,7 +175,11 @@ def retriangulate_tracks(scene: Scene, rays: TrackRays = None, *, method="l1",
       reprojection error through their camera exceeds it are dropped and
       their tracks refined again (up to PIXEL_ROUNDS times); what still
       exceeds it then is dropped without moving the point, so no inlier
-      is left above it.
+      is left above it. With `outlier_ratio` too an inlier is dropped where
+      its error exceeds that many times its track's median inlier error
+      (and OUTLIER_FLOOR_PX): 3 is a 0.2% tail of the Rayleigh distribution
+      of 2D Gaussian pixel errors, so what it drops is another point's
+      keypoint that a wrong match put into the track.
     - Tracks with fewer than max(2, min_track_length) inliers are dropped.
     rays: `cameras.track_rays(scene)` when the caller has them.
     progress(stage, done, total) and cancelled() as in `angtri.control`.
@@ -200,10 +237,14 @@ def retriangulate_tracks(scene: Scene, rays: TrackRays = None, *, method="l1",
     if max_reproj_error is not None:
         checkpoint(cancelled)
         t0 = time.perf_counter()
-        bound = float(max_reproj_error)
+        bound = np.full(len(inlier), float(max_reproj_error))
         again = None   # the tracks to measure: all, then those refined again
         for rnd in range(PIXEL_ROUNDS + 1):
             reproj = reprojection_errors(scene, np.nan_to_num(points), again, reproj)
+            if outlier_ratio is not None:   # and within `outlier_ratio` times its track's median
+                med = np.empty(T)
+                _median_inlier(reproj, ptr, inlier, med)
+                bound = np.minimum(float(max_reproj_error), np.maximum(outlier_ratio * med[track_of], OUTLIER_FLOOR_PX))
             bad = inlier & ~(reproj <= bound)
             if not bad.any():
                 break
