@@ -44,6 +44,7 @@ from .cameras import cam_rays, pixel_angle, project
 FEATURES = ("sift", "orb", "akaze", "brisk")
 MATCHERS = ("verified", "fast")
 UPSAMPLE_TO = 1600      # SIFT's input enlarged to this longer side, at most x2 (`upsample_factor`)
+SHRINK_TO = 3200        # and shrunk to this one where longer (COLMAP's max_image_size)
 CONTRAST = 0.0025       # SIFT DoG contrast threshold, OpenCV's scale (its default 0.04; COLMAP 0.02 on its own)
 CANDIDATE_RATIO = 0.95  # Lowe's ratio for the unverified candidates (`match`): loose, a track's geometry judges them
 
@@ -51,7 +52,7 @@ CANDIDATE_RATIO = 0.95  # Lowe's ratio for the unverified candidates (`match`): 
 def cache_settings():
     """What a features.h5 and a matches.h5 made earlier must agree on to be
     reused, beyond the options: (features', matches')."""
-    return ({"contrast": CONTRAST, "upsample_to": UPSAMPLE_TO},
+    return ({"contrast": CONTRAST, "upsample_to": UPSAMPLE_TO, "shrink_to": SHRINK_TO},
             {"candidate_ratio": CANDIDATE_RATIO})
 
 
@@ -77,11 +78,24 @@ class Features:
 
 def upsample_factor(width, height):
     """How much SIFT's input is enlarged: to a longer side of UPSAMPLE_TO
-    pixels, by at most x2 (SIFT's own first octave doubles it again), never
-    shrunk. Small images have their finest repeatable keypoints below the
-    scale SIFT resolves at their own size (the Middlebury pairs at x2, a
-    720x1280 phone frame at x1.25); a photograph that large has enough."""
-    return float(min(2.0, max(1.0, UPSAMPLE_TO / max(width, height))))
+    pixels, by at most x2 (SIFT's own first octave doubles it again); an
+    image longer than SHRINK_TO is shrunk to that, as COLMAP shrinks it.
+    Small images have their finest repeatable keypoints below the scale
+    SIFT resolves at their own size (the Middlebury pairs at x2, a 720x1280
+    phone frame at x1.25); a photograph between the two has enough."""
+    longer = max(width, height)
+    if longer > SHRINK_TO:
+        return SHRINK_TO / longer
+    return float(min(2.0, max(1.0, UPSAMPLE_TO / longer)))
+
+
+def sift_bytes(width, height):
+    """About the memory OpenCV's SIFT takes for an image, enlarged or
+    shrunk by `upsample_factor`: 56 bytes per pixel of its doubled first
+    octave (float32 Gaussian and difference levels, gradients; 1.37 GB
+    measured for a 3072x2048 image)."""
+    f = upsample_factor(width, height)
+    return 56 * (2 * f * width) * (2 * f * height)
 
 
 def _enlarged_size(width, height, factor):
@@ -105,7 +119,8 @@ def features(img, kind="sift", max_features=None, upsample=None) -> Features:
     if max_features is None:
         max_features = 32768 if kind == "sift" else 8192
     size = _enlarged_size(w, h, upsample)
-    src = cv2.resize(gray, size, interpolation=cv2.INTER_LINEAR) if upsample != 1.0 else gray
+    src = gray if upsample == 1.0 else cv2.resize(gray, size, interpolation=cv2.INTER_LINEAR if upsample > 1
+                                                  else cv2.INTER_AREA)
     if kind == "sift":
         det = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=CONTRAST)
     elif kind == "orb":
@@ -548,6 +563,7 @@ class PairMatches:
     tol: float = 0.0
     discarded: dict = field(default_factory=dict)
     verified: np.ndarray = None   # (K,) bool: passed every stage (all of them without `candidates`)
+    pending: np.ndarray = None    # (K,) bool: to go through the deferred stages (`verify_dense`)
 
 
 def gray(img):
@@ -558,7 +574,8 @@ def gray(img):
 
 def match(f0: Features, f1: Features, cam0, cam1, R, t, *, gray0=None, gray1=None, method="l1",
           max_error=math.radians(2.0), min_parallax=math.radians(1.5), epipolar_px=2.0, ratio=None,
-          matcher="verified", max_px=1.0, candidates=False, rays=None, dense=None) -> PairMatches:
+          matcher="verified", max_px=1.0, candidates=False, rays=None, dense=None,
+          defer_dense=False) -> PairMatches:
     """Match two images' features with their known cameras and pose (x1 = R
     x0 + t) and triangulate; see the module docstring for the stages.
     gray0, gray1: the images' gray uint8 pixels (`gray`), for the verified
@@ -569,6 +586,9 @@ def match(f0: Features, f1: Features, cam0, cam1, R, t, *, gray0=None, gray1=Non
     pass Lowe's ratio (CANDIDATE_RATIO) and meet the discard rules within
     `epipolar_px` in both images (a track across three or more views judges
     them by its geometry); `verified` then says which passed every stage.
+    defer_dense: stop before the dense check and the depth support: nothing
+    is verified then, and `pending` says which matches are to go through
+    them (`verify_dense`), for a caller that needs them only for some.
     ratio: Lowe's ratio against the second-best candidate; default none
     (1.0) with "verified", whose later stages judge ambiguity by geometry
     and appearance (on the nine Middlebury scenes a ratio of 0.9 there cost
@@ -590,7 +610,7 @@ def match(f0: Features, f1: Features, cam0, cam1, R, t, *, gray0=None, gray1=Non
     disc = discarded(res.status)
     keep = res.valid & strict
     X0 = (res.points - t) @ R
-    loose = np.zeros(len(i0), bool)
+    loose, pending = np.zeros(len(i0), bool), np.zeros(len(i0), bool)
     if (matcher == "verified" or candidates) and len(i0):
         e0 = np.linalg.norm(project(cam0, X0) - f0.xy[i0], axis=1)
         e1 = np.linalg.norm(project(cam1, res.points) - f1.xy[i1], axis=1)
@@ -621,31 +641,63 @@ def match(f0: Features, f1: Features, cam0, cam1, R, t, *, gray0=None, gray1=Non
         keep[k] = False
         keep[k[g]] = True
         stages["distinct"] = int(keep.sum())
-        if dense is None:
-            if gray0 is None or gray1 is None:
-                raise ValueError('matcher="verified" needs the gray images (gray0, gray1)')
-            up = dense_factor(f0, f1, cam0, cam1)
-            dense = dense_image(gray0, up), dense_image(gray1, up)
-        s0 = np.array([dense[0].shape[1] / cam0.width, dense[0].shape[0] / cam0.height])
-        s1 = np.array([dense[1].shape[1] / cam1.width, dense[1].shape[0] / cam1.height])
-        dense = dense_check(dense[0], dense[1], f0.xy[i0[k[g]]], f1.xy[i1[k[g]]], J[g], e0[g], e1[g], s0, s1)
-        keep[k[g[~dense]]] = False
-        stages["dense"] = int(keep.sum())
-        k3 = np.flatnonzero(keep)
-        sup = depth_support(f0.xy[i0[k3]], np.linalg.norm(X0[k3], axis=1))
-        keep[k3[~sup]] = False
-        stages["depth_support"] = int(keep.sum())
+        if defer_dense:   # the caller runs `verify_dense` on those it still needs
+            pending = keep.copy()
+            keep[:] = False
+        else:
+            if dense is None:
+                if gray0 is None or gray1 is None:
+                    raise ValueError('matcher="verified" needs the gray images (gray0, gray1)')
+                up = dense_factor(f0, f1, cam0, cam1)
+                dense = dense_image(gray0, up), dense_image(gray1, up)
+            passed = np.zeros(len(keep), bool)
+            passed[k[g]] = _dense_passed(dense, cam0, cam1, f0.xy[i0[k[g]]], f1.xy[i1[k[g]]], J[g], e0[g], e1[g])
+            keep &= passed
+            stages["dense"] = int(keep.sum())
+            k3 = np.flatnonzero(keep)
+            sup = depth_support(f0.xy[i0[k3]], np.linalg.norm(X0[k3], axis=1))
+            keep[k3[~sup]] = False
+            stages["depth_support"] = int(keep.sum())
     elif keep.any():
         k = np.flatnonzero(keep)
         keep[k] = False
         keep[k[_first_of_each(f0.xy[i0[k]], f1.xy[i1[k]])]] = True
         stages["distinct"] = int(keep.sum())
-    idx = np.flatnonzero(keep)
-    if candidates:   # one match per pixel pair, a verified one where there is
-        union = np.flatnonzero(keep | loose)
-        union = union[np.argsort(~keep[union], kind="stable")]
+    first = keep | pending   # one match per pixel pair, a verified (or pending) one where there is
+    idx = np.flatnonzero(first)
+    if candidates:
+        union = np.flatnonzero(first | loose)
+        union = union[np.argsort(~first[union], kind="stable")]
         idx = np.sort(union[_first_of_each(f0.xy[i0[union]], f1.xy[i1[union]])])
-        stages["unverified"] = int((~keep[idx]).sum())
+        stages["unverified"] = int((~first[idx]).sum())
     from .twoview import Triangulation
     kept = Triangulation(res.points[idx], res.status[idx], res.errors[idx], res.parallax[idx])
-    return PairMatches(i0[idx], i1[idx], X0[idx], kept, stages, n_cand, tol, disc, keep[idx])
+    return PairMatches(i0[idx], i1[idx], X0[idx], kept, stages, n_cand, tol, disc, keep[idx], pending[idx])
+
+
+def _dense_passed(dense, cam0, cam1, xy0, xy1, J, e0, e1):
+    """`dense_check` of the `dense_image`s `dense` of two cameras' images."""
+    s0 = np.array([dense[0].shape[1] / cam0.width, dense[0].shape[0] / cam0.height])
+    s1 = np.array([dense[1].shape[1] / cam1.width, dense[1].shape[0] / cam1.height])
+    return dense_check(dense[0], dense[1], xy0, xy1, J, e0, e1, s0, s1)
+
+
+def verify_dense(pm: PairMatches, f0, f1, cam0, cam1, R, t, dense, which, support):
+    """The last two stages of the verified matcher (`match`), deferred
+    (defer_dense): of the matches `which` (indices into pm), those that
+    pass the dense check and have depth support among the matches
+    `support` (bool (K,): the others known good) and those of `which` that
+    passed. Returns bool (len(which),)."""
+    which = np.asarray(which, np.int64)
+    out = np.zeros(len(which), bool)
+    if not len(which):
+        return out
+    xy0, xy1 = f0.xy[pm.i0[which]], f1.xy[pm.i1[which]]
+    J, e1, e0 = local_geometry(cam0, cam1, np.asarray(R, float), np.asarray(t, float), xy0, pm.points[which])
+    out = _dense_passed(dense, cam0, cam1, xy0, xy1, J, e0, e1)
+    good = np.asarray(support, bool).copy()
+    good[which[out]] = True
+    g = np.flatnonzero(good)
+    sup = np.zeros(len(pm.i0), bool)
+    sup[g] = depth_support(f0.xy[pm.i0[g]], np.linalg.norm(pm.points[g], axis=1))
+    return out & sup[which]

@@ -302,14 +302,14 @@ def _roots(parent):
 
 class ImageCache:
     """What matching an image's pairs needs, per image row, made on demand
-    and kept for the `size` most recently used: its gray pixels for the
-    dense check (`matching.dense_image`), and with a feature store its
-    features and their rays. Safe to use from several threads."""
+    and kept, the most recently used first, up to `budget` bytes: its gray
+    pixels for the dense check (`matching.dense_image`), and with a feature
+    store its features and their rays. Safe to use from several threads."""
 
-    def __init__(self, scene, paths, features=None, size=16):
+    def __init__(self, scene, paths, features=None, budget=512 * 2**20):
         import threading
-        self.scene, self.paths, self.store, self.size = scene, paths, features, size
-        self.items, self.lock = OrderedDict(), threading.RLock()   # rays() takes features() inside
+        self.scene, self.paths, self.store, self.budget = scene, paths, features, budget
+        self.items, self.lock, self.bytes = OrderedDict(), threading.RLock(), 0   # rays() takes features() inside
 
     def bgr(self, row):
         from .images import load
@@ -319,10 +319,14 @@ class ImageCache:
         with self.lock:
             if key in self.items:
                 self.items.move_to_end(key)
-                return self.items[key]
-            value = self.items[key] = make()
-            if len(self.items) > self.size:
-                self.items.popitem(last=False)
+                return self.items[key][0]
+            value = make()
+            size = sum(a.nbytes for a in (value.xy, value.desc, value.angle, value.scale)) \
+                if isinstance(value, matching.Features) else value.nbytes
+            self.items[key] = (value, size)
+            self.bytes += size
+            while self.bytes > self.budget and len(self.items) > 1:
+                self.bytes -= self.items.popitem(last=False)[1][1]
             return value
 
     def dense(self, row, upsample):
@@ -336,13 +340,19 @@ class ImageCache:
         return self._get(("rays", row), lambda: cam_rays(self.scene.camera(row), self.features(row).xy))
 
 
+FEATURE_MEMORY = 3 * 2**30   # bytes the detectors may take at once (`extract`'s threads)
+
+
 def extract(scene, images: ImageCache, store, *, features="sift", max_features=None, progress=None,
             cancelled=None, threads=2):
     """Features of every image row of `scene` into `store` (an
-    `io.h5.FeatureStore`), those it already holds skipped; `threads`
+    `io.h5.FeatureStore`), those it already holds skipped; up to `threads`
     images at a time (OpenCV's detectors release the GIL and run on one
-    core each). Returns the number of keypoints per row."""
+    core each), as many as FEATURE_MEMORY holds (`matching.sift_bytes`).
+    Returns the number of keypoints per row."""
     from concurrent.futures import ThreadPoolExecutor
+    largest = max(matching.sift_bytes(c.width, c.height) for c in scene.cameras.values())
+    threads = int(max(1, min(threads, FEATURE_MEMORY // largest)))
 
     def work(row):
         img = images.bgr(row)
@@ -363,28 +373,28 @@ def extract(scene, images: ImageCache, store, *, features="sift", max_features=N
 def match_pairs(scene, pairs, images: ImageCache, store, *, method, max_error, min_parallax, epipolar_px, ratio,
                 matcher, candidates=True, progress=None, cancelled=None, threads=2):
     """Match the image row pairs `pairs` with their known relative poses
-    (`matching.match`, with its unverified candidates) into `store` (an
-    `io.h5.MatchStore`), those it already holds skipped; `threads` pairs at
-    a time (the kernels release the GIL). images: an ImageCache with the
-    feature store. Returns ([(a, i0, b, i1, error, verified)] per pair with
-    matches, {stage: matches summed over the pairs})."""
+    (`matching.match`, with its unverified candidates, its last stages
+    deferred: `verify_pairs`) into `store` (an `io.h5.MatchStore`), those it
+    already holds skipped; `threads` pairs at a time (the kernels release
+    the GIL). images: an ImageCache with the feature store. Returns
+    ([(a, i0, b, i1, error, verified)] per pair with matches, {stage:
+    matches summed over the pairs})."""
     from concurrent.futures import ThreadPoolExecutor
 
     def work(pair):
         a, b = pair
         fa, fb = images.features(a), images.features(b)
         if not np.linalg.norm(scene.centres[a] - scene.centres[b]) > 0:   # one centre: nothing to triangulate
-            return len(fa), np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0), np.empty(0, bool), {}
+            return len(fa), np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0), np.empty(0, bool), {}, None
         (Ra, ta), (Rb, tb) = scene.pose(a), scene.pose(b)
         R = Rb @ Ra.T
         up = matching.dense_factor(fa, fb, scene.camera(a), scene.camera(b))
         m = matching.match(fa, fb, scene.camera(a), scene.camera(b), R, tb - R @ ta,
-                           rays=(images.rays(a), images.rays(b)),
-                           dense=(images.dense(a, up), images.dense(b, up)) if matcher == "verified" else None,
-                           method=method, max_error=max_error, min_parallax=min_parallax, epipolar_px=epipolar_px,
-                           ratio=ratio, matcher=matcher, candidates=candidates)
+                           rays=(images.rays(a), images.rays(b)), method=method, max_error=max_error,
+                           min_parallax=min_parallax, epipolar_px=epipolar_px, ratio=ratio, matcher=matcher,
+                           candidates=candidates, defer_dense=True)
         return (len(fa), m.i0, m.i1, m.result.errors.sum(1), m.verified,
-                {k: int(v) for k, v in m.stages.items() if k != "keypoints"})
+                {k: int(v) for k, v in m.stages.items() if k != "keypoints"}, m.pending)
 
     stage = Stage(progress, cancelled, "matching", len(pairs))
     todo = [p for p in pairs if (scene.names[p[0]], scene.names[p[1]]) not in store]
@@ -406,3 +416,60 @@ def match_pairs(scene, pairs, images: ImageCache, store, *, method, max_error, m
     stage.step()
     store.flush()
     return found, stages
+
+
+def stage_counts(scene, pairs, store):
+    """{stage: matches left after it} summed over the pairs in `store`."""
+    stages = {}
+    for a, b in pairs:
+        for k, v in store.get((scene.names[a], scene.names[b]))[4].items():
+            stages[k] = stages.get(k, 0) + v
+    return stages
+
+
+def verify_pairs(scene, found, confirmed, images: ImageCache, store, *, method, max_error, min_parallax,
+                 progress=None, cancelled=None, threads=2):
+    """The matcher's deferred last stages (`matching.verify_dense`: the dense
+    check, the depth support) for the pending matches of `found` (as
+    `match_pairs` returns them) that no third view confirms (`confirmed`,
+    bool per match of `found` in order): only a point seen in two views
+    needs them. Updates `store` and the verified flags in `found`."""
+    from concurrent.futures import ThreadPoolExecutor
+    from .twoview import triangulate
+    offsets = np.cumsum([0] + [len(m[1]) for m in found])
+
+    def work(n):
+        a, i0, b, i1, err, verified = found[n]
+        key = (scene.names[a], scene.names[b])
+        pending = store.pending(key)
+        need = np.flatnonzero(pending & ~confirmed[offsets[n]:offsets[n + 1]])
+        if not pending.any():
+            return None
+        fa, fb = images.features(a), images.features(b)
+        (Ra, ta), (Rb, tb) = scene.pose(a), scene.pose(b)
+        R = Rb @ Ra.T
+        t = tb - R @ ta
+        res = triangulate(images.rays(a)[i0], images.rays(b)[i1], R, t, method, max_error=max_error,
+                          min_parallax=min_parallax)
+        pm = matching.PairMatches(i0, i1, (res.points - t) @ R, res)
+        up = matching.dense_factor(fa, fb, scene.camera(a), scene.camera(b))
+        ok = matching.verify_dense(pm, fa, fb, scene.camera(a), scene.camera(b), R, t,
+                                   (images.dense(a, up), images.dense(b, up)), need,
+                                   confirmed[offsets[n]:offsets[n + 1]])
+        out = verified.copy()
+        out[need] = ok
+        return out, {"pending_unconfirmed": len(need), "dense_and_depth_support": int(ok.sum())}
+
+    todo = [n for n, m in enumerate(found) if store.pending((scene.names[m[0]], scene.names[m[2]])).any()]
+    stage = Stage(progress, cancelled, "verifying", len(todo))
+    with ThreadPoolExecutor(threads, thread_name_prefix="angtri-verify") as pool:
+        try:
+            for n, out in zip(todo, pool.map(work, todo)):
+                if out is not None:
+                    a, i0, b, i1, err, _ = found[n]
+                    store.set_verified((scene.names[a], scene.names[b]), *out)
+                    found[n] = (a, i0, b, i1, err, out[0])
+                stage.step()
+        finally:
+            pool.shutdown(cancel_futures=True)
+    store.flush()

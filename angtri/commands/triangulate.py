@@ -115,13 +115,21 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
             epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, progress=progress, cancelled=cancelled)
         timing["match"] = time.perf_counter() - t0
         checkpoint(cancelled)
+        # a match joins tracks where a third image's keypoint confirms it, or
+        # where it passes every stage of the matcher (the last ones needed
+        # only for what is not confirmed)
+        t0 = time.perf_counter()
+        a, b, _, _ = multiview.flat_matches(n_kp, found)
+        third = multiview.third_view_confirmed(n_kp, a, b)
+        multiview.verify_pairs(scene, found, third, image_cache, ms, method=method, max_error=max_error,
+                               min_parallax=min_parallax, progress=progress, cancelled=cancelled)
+        timing["verify"] = time.perf_counter() - t0
+        stages = multiview.stage_counts(scene, pair_rows, ms)
         t0 = time.perf_counter()
         with_kp = scene.with_keypoints([fs.get(name).xy for name in scene.names])
-        # a match joins tracks where it passed every stage of the matcher, or
-        # where a third image's keypoint confirms it
         a, b, cost, ver = multiview.flat_matches(n_kp, found)
-        ok = ver | multiview.third_view_confirmed(n_kp, a, b)
-        stages["third_view_confirmed"] = int(ok.sum())
+        ok = ver | third
+        stages["third_view_confirmed"] = int(third.sum())
         timing["tracks"] = time.perf_counter() - t0
         built, tr, refused = _points_in_rounds(
             with_kp, n_kp, (a[ok], b[ok], cost[ok], ver[ok]), pair_rows, fs, progress, cancelled, timing,

@@ -10,8 +10,9 @@ matches.h5: one group per pair `name0/name1` ("/" in a name as "-", as
 hloc) holding `matches0` (N0,) int32 (-1: no match) and `matching_scores0`
 (N0,) float64 (angtri: minus the match's angular error in radians), and
 `verified0` (N0,) bool (the match passed every stage of the matcher, not
-only its geometry), and attribute `stages` (JSON: matches left after each
-stage of the matcher).
+only its geometry), `pending0` (N0,) bool (its last stages are still to
+run), and attribute `stages` (JSON: matches left after each stage of the
+matcher).
 Each file records the settings it was made with (`settings`, JSON); a file
 made with other settings is not reused.
 """
@@ -94,7 +95,7 @@ class MatchStore(_Store):
         g = self.file.get(pair_key(*pair))
         return g is not None and "matches0" in g and g.attrs.get("complete", False)
 
-    def put(self, pair, n0, i0, i1, error, verified=None, stages=None):
+    def put(self, pair, n0, i0, i1, error, verified=None, stages=None, pending=None):
         key = pair_key(*pair)
         if key in self.file:
             del self.file[key]
@@ -108,6 +109,10 @@ class MatchStore(_Store):
         v = np.zeros(n0, bool)
         v[i0] = True if verified is None else verified
         g.create_dataset("verified0", data=v)
+        p = np.zeros(n0, bool)
+        if pending is not None:
+            p[i0] = pending
+        g.create_dataset("pending0", data=p)
         g.attrs["stages"] = json.dumps(stages or {})
         g.attrs["complete"] = True
 
@@ -120,3 +125,20 @@ class MatchStore(_Store):
         i0 = np.flatnonzero(m >= 0)
         return (i0, m[i0].astype(np.int64), -g["matching_scores0"][()][i0], g["verified0"][()][i0],
                 json.loads(g.attrs["stages"]))
+
+    def pending(self, pair):
+        """(K,) bool per match of `get`: still to go through the matcher's
+        deferred stages (`matching.verify_dense`)."""
+        g = self.file[pair_key(*pair)]
+        return g["pending0"][()][g["matches0"][()] >= 0]
+
+    def set_verified(self, pair, verified, stages):
+        """The deferred stages' outcome: verified (K,) per match of `get`,
+        none pending any more; stages added to the pair's counts."""
+        g = self.file[pair_key(*pair)]
+        m = g["matches0"][()]
+        v = np.zeros(len(m), bool)
+        v[m >= 0] = verified
+        g["verified0"][...] = v
+        g["pending0"][...] = False
+        g.attrs["stages"] = json.dumps({**json.loads(g.attrs["stages"]), **stages})
