@@ -4,28 +4,38 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
 OUT ?= out
 
-.PHONY: install test reconstruct bench fixtures clean
+.PHONY: install install-test test reconstruct bench fixtures clean
 
 install: $(STAMP)
 
+# the package and what it imports, and numba's compiled kernels
 $(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e .
+	$(BIN)/python -m angtri.warmup
+	@touch $@
+
+install-test: $(TEST_STAMP)
+
+# the tests' extra: pytest, hypothesis, and Open3D and trimesh to read the
+# PLY files back (Open3D needs the system's libusb-1.0)
+$(TEST_STAMP): $(STAMP)
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
 	  if [ "$$(id -u)" = 0 ]; then \
-	    echo "installing libusb-1.0-0 (needed by Open3D)"; \
+	    echo "installing libusb-1.0-0 (needed by Open3D, for the tests)"; \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
 	  else \
 	    echo "Open3D needs libusb-1.0-0: run 'sudo apt-get install -y libusb-1.0-0', then make again"; exit 1; \
 	  fi; \
 	fi
-	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
-	$(BIN)/python -m angtri.warmup
 	@touch $@
 
-test: install
+test: install-test
 	$(BIN)/python -m pytest -q
 
 reconstruct: install
@@ -40,9 +50,11 @@ reconstruct: install
 	  -o $(OUT)/triangulate_fisheye --overwrite
 	$(BIN)/angtri triangulate data_fixtures/multiview_equirect/model --images data_fixtures/multiview_equirect/images \
 	  -o $(OUT)/triangulate_equirect --overwrite
+	$(BIN)/angtri triangulate data_fixtures/multiview_fisheye/transforms.json -o $(OUT)/triangulate_nerfstudio --overwrite
 	@echo "retriangulate outputs: $(OUT)/pinhole $(OUT)/fisheye $(OUT)/equirect (points.ply, sparse/, report.json, report.html)"
 	@echo "pair outputs: $(OUT)/pair_fisheye $(OUT)/pair_equirect (points.ply, report.json, report.html)"
 	@echo "triangulate outputs: $(OUT)/triangulate_fisheye $(OUT)/triangulate_equirect (sparse/, points.ply, report.json, report.html)"
+	@echo "  and from nerfstudio's transforms.json: $(OUT)/triangulate_nerfstudio (also sparse_pc.ply, transforms.json)"
 
 bench: install
 	$(BIN)/python benchmarks/bench_kernels.py

@@ -4,16 +4,13 @@ The public names load on first use (PEP 562), so `import angtri` stays
 cheap; `from angtri import triangulate` works as usual. Importing angtri
 changes no signal handler, environment variable or warnings filter.
 """
-import sys
-
 # pycolmap 4.2.1's wheel and Python's zlib module clash: if pycolmap loads
 # before zlib, the first zlib compression aborts the process (free(): invalid
-# pointer). Loading zlib first avoids it; angtri itself never compresses
-# (its reports are SVG and JPEG), so a caller who imported pycolmap first
-# is safe with angtri, but should import zlib (or angtri) first for their
-# own zlib use.
-if "pycolmap" not in sys.modules:
-    import zlib  # noqa: F401  isort: skip
+# pointer). Loading zlib first avoids it (and after pycolmap it changes
+# nothing); angtri itself never compresses (its reports are SVG and JPEG),
+# so a caller who imported pycolmap first is safe with angtri, but should
+# import zlib (or angtri) first for their own zlib use.
+import zlib  # noqa: F401  isort: skip
 
 __version__ = "0.4.0"
 

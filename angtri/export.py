@@ -49,16 +49,16 @@ def _ply_field(v):
     return np.dtype("<f8"), v
 
 
-def write_ply(path, xyz, rgb, **fields):
-    """Binary little-endian PLY: x, y, z (double), red, green, blue (uchar)
-    and each extra field as one scalar property (see `_ply_field`; split
-    64-bit ids with `split_id` first to keep them exact). Readable by Open3D,
-    trimesh, MeshLab and CloudCompare."""
+def write_ply(path, xyz, rgb, *, xyz_type="<f8", **fields):
+    """Binary little-endian PLY: x, y, z (double; xyz_type "<f4": float),
+    red, green, blue (uchar) and each extra field as one scalar property
+    (see `_ply_field`; split 64-bit ids with `split_id` first to keep them
+    exact). Readable by Open3D, trimesh, MeshLab and CloudCompare."""
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     if len(xyz) == 0:
         raise ValueError("no points to write: every track or match was discarded")
-    cols = [("x", np.dtype("<f8"), xyz[:, 0]), ("y", np.dtype("<f8"), xyz[:, 1]),
-            ("z", np.dtype("<f8"), xyz[:, 2])]
+    t = np.dtype(xyz_type)
+    cols = [("x", t, xyz[:, 0]), ("y", t, xyz[:, 1]), ("z", t, xyz[:, 2])]
     rgb = np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)
     cols += [(c, np.dtype("u1"), rgb[:, i]) for i, c in enumerate(("red", "green", "blue"))]
     cols += [(name, *_ply_field(v)) for name, v in fields.items()]

@@ -52,7 +52,8 @@ CANDIDATE_RATIO = 0.95  # Lowe's ratio for the unverified candidates (`match`): 
 def cache_settings():
     """What a features.h5 and a matches.h5 made earlier must agree on to be
     reused, beyond the options: (features', matches')."""
-    return ({"contrast": CONTRAST, "upsample_to": UPSAMPLE_TO, "shrink_to": SHRINK_TO},
+    return ({"contrast": CONTRAST, "upsample_to": UPSAMPLE_TO, "shrink_to": SHRINK_TO,
+             "candidates_per_keypoint": CANDIDATES_PER_KEYPOINT, "budget_band_px": BUDGET_BAND_PX},
             {"candidate_ratio": CANDIDATE_RATIO})
 
 
@@ -96,6 +97,26 @@ def sift_bytes(width, height):
     measured for a 3072x2048 image)."""
     f = upsample_factor(width, height)
     return 56 * (2 * f * width) * (2 * f * height)
+
+
+def keypoint_budget(width, height):
+    """Keypoints worth detecting in a `width` x `height` image for matching
+    along epipolar lines: as many as leave each keypoint about
+    CANDIDATES_PER_KEYPOINT others, on average, within +-BUDGET_BAND_PX of
+    its epipolar line (a line about the image diagonal long), in the
+    strongest first. Matching a pair costs keypoints x candidates, so this
+    grows as the square root of the area (3,760 at 480x270, 20,000 at
+    720x1280, 32,768 from 1600x1200 up) and caps the textured small frames
+    of a video, where SIFT on the enlarged image finds 12-30 thousand: on
+    Lund door at 480x717, 12,800 of them give 2.5x fewer points than
+    30,000 in 2.5x less time, at 0.184 px against 0.222."""
+    diag = math.hypot(width, height)
+    band = 2 * BUDGET_BAND_PX * diag
+    return int(min(32768, max(1024, CANDIDATES_PER_KEYPOINT * width * height / band)))
+
+
+CANDIDATES_PER_KEYPOINT = 128
+BUDGET_BAND_PX = 2.0
 
 
 def _enlarged_size(width, height, factor):
@@ -184,24 +205,29 @@ def _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q_is_0, q, k):
 
 @njit(cache=True, fastmath=True, inline="always")
 def _dist(dq, dk, q, k):
-    d = np.float32(0.0)
+    """Squared L2 distance of the uint8 descriptors dq[q] and dk[k], exact
+    in int32 (128 x 255^2 < 2^31)."""
+    d = np.int32(0)
     for j in range(dq.shape[1]):
-        e = dq[q, j] - dk[k, j]
+        e = np.int32(dq[q, j]) - np.int32(dk[k, j])
         d += e * e
     return d
 
 
 @njit(parallel=True, cache=True)
 def _best_two(mq, cq, sq, phq, mk, sk, blocks, block_s, phk, t, dq, dk,
-              sin_tol, sin_far, q_is_0, out_best, out_d1, out_d2, out_n):
+              sin_tol, sin_far, q_is_0, order, out_best, out_d1, out_d2, out_n):
     """For each query ray its two nearest candidates by descriptor (squared
     L2) and its number of candidates. The targets (mk, sk, dk, phk) come in
     blocks (rows blocks[b]:blocks[b+1]) of |t x m| >= block_s[b], each sorted
     by epipolar-plane angle phk in [0, pi): a candidate of a query lies
     within asin(sin_tol / min(|t x m_q|, block_s[b])) of its plane angle
     (the L1 test below, with |t x m_k| >= block_s[b]), so each block is
-    visited in that window only, over contiguous rows."""
-    for q in prange(mq.shape[0]):
+    visited in that window only, over contiguous rows. The queries are
+    taken in `order` (by plane angle: neighbours read the same targets, from
+    the cache rather than memory)."""
+    for i in prange(mq.shape[0]):
+        q = order[i]
         best, d1, d2, n = -1, np.inf, np.inf, 0
         for blk in range(len(blocks) - 1):
             lo_row, hi_row = blocks[blk], blocks[blk + 1]
@@ -246,11 +272,20 @@ def _plane_angles(c, t):
     return np.mod(np.arctan2(c @ v, c @ u), np.pi)
 
 
+def _uint8(d):
+    d = np.asarray(d)
+    if d.dtype != np.uint8:
+        if d.size and (d.min() < 0 or d.max() > 255 or not np.array_equal(d, np.round(d))):
+            raise ValueError("descriptors must be integers in 0..255")
+        d = d.astype(np.uint8)
+    return np.ascontiguousarray(d)
+
+
 def epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.7, binary=False, with_ratio=False):
     """Mutual, ratio-tested best matches among epipolar candidates.
 
-    f0 (N0, 3), f1 (N1, 3) rays of cameras 0 and 1; d0, d1 uint8 (or any
-    integer-valued) descriptors; x1 = R x0 + t; tol radians. Returns (i0, i1,
+    f0 (N0, 3), f1 (N1, 3) rays of cameras 0 and 1; d0, d1 descriptors of
+    integers in 0..255 (uint8: SIFT's, or a binary one's bits); x1 = R x0 + t; tol radians. Returns (i0, i1,
     n_candidates) with n_candidates per keypoint of image 0; with_ratio also
     each match's Lowe ratio (its distance over the second best's, the
     larger of the two directions; 0 where a keypoint has one candidate).
@@ -258,8 +293,7 @@ def epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.7, binary=False, with_rati
     def unit(v):
         v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
         return np.ascontiguousarray(v / np.linalg.norm(v, axis=-1, keepdims=True))
-    d0 = np.ascontiguousarray(np.asarray(d0), dtype=np.float32)
-    d1 = np.ascontiguousarray(np.asarray(d1), dtype=np.float32)
+    d0, d1 = _uint8(d0), _uint8(d1)
     t = unit(t)[0]
     m0, m1 = unit(np.asarray(f0) @ np.asarray(R).T), unit(f1)
     c0, c1 = np.cross(t, m0), np.cross(t, m1)
@@ -280,7 +314,7 @@ def epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.7, binary=False, with_rati
         if n and len(mk):
             _best_two(mq, np.ascontiguousarray(cq), sq, pq, mk[perm], sk[perm], blocks, tiers,
                       np.ascontiguousarray(pk[perm]), t, dq, dk[perm],
-                      sin_tol, sin_far, q0, best, e1, e2, cnt)
+                      sin_tol, sin_far, q0, np.argsort(pq, kind="stable"), best, e1, e2, cnt)
             best = np.where(best >= 0, perm[np.maximum(best, 0)], -1)
         else:
             best[:], cnt[:] = -1, 0

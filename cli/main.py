@@ -161,15 +161,20 @@ def build_parser():
     q.set_defaults(func=_pair)
 
     m = sub.add_parser("triangulate", help="a sparse model from posed images (any camera model)",
-                       description="Detect features once per image of a COLMAP model's posed images "
-                       "(found by name under --images), match image pairs along their known epipolar "
+                       description="Detect features once per posed image (a COLMAP model's images, "
+                       "found by name under --images; or nerfstudio's transforms.json frames), match image pairs along their known epipolar "
                        "geometry (verified as in `pair`), build tracks (never two keypoints of one image "
                        "in a track), triangulate them pairwise with the method and the discard rules, "
                        "refine, and write sparse/ (cameras and poses as given, every image's keypoints "
                        "as its points2D, the new points3D), points.ply, report.json and report.html "
-                       "into --output. The model's own points3D are ignored.")
-    m.add_argument("model", metavar="MODEL_DIR", help="COLMAP model (binary or text) with cameras and poses")
-    m.add_argument("--images", required=True, metavar="DIR", help="image folder (COLMAP names, sub-folders allowed)")
+                       "into --output. The model's own points3D are ignored. From a transforms.json also "
+                       "sparse_pc.ply and a copy of the json with ply_file_path set, so that "
+                       "`ns-train splatfacto --data OUTPUT` starts from these points.")
+    m.add_argument("model", metavar="MODEL", help="COLMAP model folder (binary or text) with cameras and "
+                   "poses, or nerfstudio's transforms.json (or the folder holding it)")
+    m.add_argument("--images", metavar="DIR", help="image folder: required for a COLMAP model (its image "
+                   "names, sub-folders allowed); for a transforms.json, the frames by file name instead "
+                   "of its file_path (e.g. nerfstudio's downscaled images_2/: intrinsics are scaled)")
     m.add_argument("--pairs", metavar="FILE", help="hloc-style pairs file (`name0 name1` per line). "
                    "Without it: every pair for up to 20 images; beyond that, for each image the up "
                    "to 20 others whose view cones overlap its own most")
@@ -236,8 +241,9 @@ def _triangulate(a, run):
     res = triangulate.main(model=a.model, images=a.images, output=a.output, pairs=a.pairs, cache=a.cache,
                            overwrite=a.overwrite, min_track_length=a.min_track_length, **_angles(a),
                            **_tracks(a), **_matching(a), **run)
+    extra = ", sparse_pc.ply, transforms.json" if res.options.get("poses") == "nerfstudio" else ""
     return triangulate.summary(res) + [_timing(res.timing_s),
-                                       f"wrote {a.output}/sparse/, points.ply, report.json, report.html"]
+                                       f"wrote {a.output}/sparse/, points.ply, report.json, report.html{extra}"]
 
 
 def _evaluate(a, run):

@@ -6,7 +6,11 @@ file) from the repository root.
 - pair_{fisheye,equirect}/: a rendered image pair of a textured box room
   (OPENCV_FISHEYE with a 220-degree field of view, EQUIRECTANGULAR 360),
   pose.json for `angtri pair`, and scene.json with the room and camera 0's
-  pose, the geometry the pair is checked against.
+  pose, the geometry the pair is checked against;
+- multiview_{fisheye,equirect}/: a rendered walk through the room, its
+  COLMAP model (cameras and poses) and images for `angtri triangulate`;
+  multiview_fisheye/transforms.json: the same poses as nerfstudio writes
+  them (OpenGL camera-to-world).
 """
 import json
 import sys
@@ -74,7 +78,27 @@ def sequences(n=4):
         print(f"{out}: {cam.model_name} {cam.width}x{cam.height}, {n} views")
 
 
-if __name__ == "__main__":   # make_fixtures.py [models|pairs|sequences|all [FOLDER]]
-    todo = ["models", "pairs", "sequences"] if len(sys.argv) < 2 or sys.argv[1] == "all" else [sys.argv[1]]
+def transforms():
+    """multiview_fisheye/transforms.json from its model: c2w = [R^T diag(1, -1, -1) | -R^T t]."""
+    import numpy as np
+    out = HERE / "multiview_fisheye"
+    scene = colmap.read_model(out / "model", points=False)
+    cam = scene.camera(0)
+    fx, fy, cx, cy, k1, k2, k3, k4 = (float(p) for p in cam.params)
+    frames = []
+    for k, name in enumerate(scene.names):
+        R, t = scene.pose(k)
+        c2w = np.eye(4)
+        c2w[:3, :3] = R.T @ np.diag([1.0, -1.0, -1.0])
+        c2w[:3, 3] = -R.T @ t
+        frames.append({"file_path": f"images/{name}", "transform_matrix": c2w.tolist()})
+    d = {"camera_model": "OPENCV_FISHEYE", "w": cam.width, "h": cam.height, "fl_x": fx, "fl_y": fy,
+         "cx": cx, "cy": cy, "k1": k1, "k2": k2, "k3": k3, "k4": k4, "frames": frames}
+    (out / "transforms.json").write_text(json.dumps(d, indent=1) + "\n")
+    print(f"{out / 'transforms.json'}: {len(frames)} frames")
+
+
+if __name__ == "__main__":   # make_fixtures.py [models|pairs|sequences|transforms|all [FOLDER]]
+    todo = ["models", "pairs", "sequences", "transforms"] if len(sys.argv) < 2 or sys.argv[1] == "all" else [sys.argv[1]]
     for name in todo:
         globals()[name]()

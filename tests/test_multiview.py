@@ -69,3 +69,29 @@ def test_pairs_from_poses_beyond_twenty_images():
         assert {k - 1, k + 1} & set(range(30)) <= partners[k]
     assert not partners[30]
     assert len(pairs) <= 30 * PAIRS_PER_IMAGE
+
+
+def test_third_view_confirmation_is_a_triangle_of_matches():
+    """Against brute force over random match graphs: a match is confirmed
+    exactly when some keypoint of a third image is matched to both ends."""
+    from angtri.multiview import third_view_confirmed
+    rng = np.random.default_rng(3)
+    n_kp = [30, 25, 40, 20]
+    off = np.concatenate([[0], np.cumsum(n_kp)])
+    image_of = np.repeat(np.arange(4), n_kp)
+    a, b = [], []
+    for i in range(4):
+        for j in range(i + 1, 4):
+            k = rng.integers(10, 30)
+            a += list(off[i] + rng.integers(0, n_kp[i], k))
+            b += list(off[j] + rng.integers(0, n_kp[j], k))
+    a, b = np.array(a), np.array(b)
+    got = third_view_confirmed(n_kp, a, b)
+    nbr = {}
+    for u, v in zip(a, b):
+        nbr.setdefault(u, set()).add(v)
+        nbr.setdefault(v, set()).add(u)
+    want = np.array([any(image_of[w] not in (image_of[u], image_of[v]) for w in nbr[u] & nbr[v])
+                     for u, v in zip(a, b)])
+    np.testing.assert_array_equal(got, want)
+    assert 0 < want.sum() < len(want)

@@ -1,9 +1,13 @@
 """`angtri triangulate`: a sparse model from posed images, any camera model, as compute -> result -> outputs.
 
-    scene = io.colmap.read_model("model", points=False)   # or io.nerfstudio.read_transforms(...)
-    result = compute(scene, "images/")                    # a Triangulated
+    scene = io.colmap.read_model("model", points=False)
+    result = compute(scene, "images/")     # a Triangulated
     with export.atomic_dir("out") as tmp:
-        write(result, tmp)                                # sparse/, points.ply, report.json, report.html
+        write(result, tmp)                 # sparse/, points.ply, report.json, report.html
+or, from nerfstudio's poses,
+    tf = io.nerfstudio.read_transforms("data/transforms.json")
+    result = compute(tf.scene, tf.paths)
+    ... write(result, tmp, transforms=tf)  # and sparse_pc.ply, transforms.json
 or `main(model=..., images=..., output=...)` for all of it.
 
 Features once per image (`matching.features`), pose-guided matching per pair
@@ -12,7 +16,9 @@ matches (`multiview.build_tracks`), then the track machinery of
 `retriangulate` (pairwise hypotheses, discard rules, scoring, refinement,
 pixel bound).
 """
+import dataclasses
 import math
+import os
 import tempfile
 import time
 from contextlib import contextmanager
@@ -24,7 +30,7 @@ import numpy as np
 from .. import export, images as _images, matching, multiview, report
 from ..cameras import track_rays
 from ..control import Stage, checkpoint
-from ..io import colmap, h5
+from ..io import colmap, h5, nerfstudio
 from ..io.colmap import ModelError
 from ..scene import Scene, csr
 from ..tracks import UNVERIFIED, TrackResult, concat, per_track_mean, refine_mode, retriangulate_tracks, subset
@@ -64,6 +70,7 @@ class Triangulated:
     refused: int
     options: dict
     timing_s: dict
+    notes: tuple = ()
 
 
 def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_error=math.radians(2.0),
@@ -71,7 +78,8 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
             max_reproj_error=4.0, features="sift", max_features=None, epipolar_px=2.0, ratio=None,
             matcher="verified", progress=None, cancelled=None) -> Triangulated:
     """Match and triangulate the posed images of `scene` (its points are
-    ignored), found by name under the folder `images`.
+    ignored): `images` a folder holding them by name, or one path per image
+    row.
 
     pairs: None (chosen from the poses: `multiview.select_pairs`), or
     (name0, name1) pairs; cache: a folder for features.h5 and matches.h5
@@ -82,7 +90,13 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
     if scene.num_images < 2:
         raise ModelError(f"{scene.num_images} posed image(s); triangulation needs at least two")
     timing = {}
-    paths, missing = _images.find(images, scene.names)
+    if isinstance(images, (str, os.PathLike)):
+        paths, missing = _images.find(images, scene.names)
+    else:
+        paths = {k: Path(p) for k, p in enumerate(images)}
+        if len(paths) != scene.num_images:
+            raise ValueError(f"{len(paths)} image paths for {scene.num_images} images")
+        missing = [str(p) for p in paths.values() if not p.is_file()]
     if missing:
         raise ModelError(f"{images}: {len(missing)} of the {scene.num_images} posed images not found "
                          f"({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''})")
@@ -158,10 +172,16 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
     options = dict(method=method, max_error=max_error, min_parallax=min_parallax,
                    min_track_length=min_track_length, max_pairs=max_pairs, refine=refine,
                    max_reproj_error=max_reproj_error, features=features, max_features=max_features,
-                   epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, images=str(images),
+                   epipolar_px=epipolar_px, ratio=ratio, matcher=matcher,
+                   images=str(images) if isinstance(images, (str, os.PathLike)) else _folder_of(paths),
                    cache=None if cache is None else str(cache))
     return Triangulated(scene, built, out, tr, reproj, mean_ang[kept], tr.parallax[kept], pair_rows, how,
                         stages, refused, options, timing)
+
+
+def _folder_of(paths):
+    """The deepest folder holding all of `paths` ({row: path})."""
+    return os.path.commonpath([os.path.abspath(p.parent) for p in paths.values()])
 
 
 ROUNDS = 3   # tracks built again from the matches of the keypoints no point took
@@ -297,10 +317,14 @@ def _two_views_verified(built, tr, verified):
 
 # --- outputs ------------------------------------------------------------------------------------
 
-def write(result: Triangulated, folder, *, cancelled=None):
+def write(result: Triangulated, folder, *, transforms=None, cancelled=None):
     """sparse/ (binary COLMAP model: cameras and poses as given, every
     image's keypoints as its points2D, the new points3D), points.ply,
-    report.json and report.html into the existing folder `folder`."""
+    report.json and report.html into the existing folder `folder`; with
+    `transforms` (the `io.nerfstudio.Transforms` the scene came from) also
+    sparse_pc.ply (float x, y, z and uchar colours, as ns-process-data
+    writes it) and a copy of the json for that folder, its ply_file_path
+    set: a dataset folder `ns-train splatfacto --data` takes as it is."""
     folder = Path(folder)
     s = result.scene
     t0 = time.perf_counter()
@@ -309,6 +333,9 @@ def write(result: Triangulated, folder, *, cancelled=None):
     checkpoint(cancelled)
     export.write_ply(folder / "points.ply", s.xyz, s.rgb, error=result.mean_error * DEG,
                      parallax=result.parallax * DEG, n_inliers=s.track_lengths, **export.split_id(s.point_ids))
+    if transforms is not None:
+        export.write_ply(folder / "sparse_pc.ply", s.xyz, s.rgb, xyz_type="<f4")
+        nerfstudio.write_transforms(transforms, folder / "transforms.json", ply_file_path="sparse_pc.ply")
     result.timing_s["write"] = time.perf_counter() - t0
     checkpoint(cancelled)
     t0 = time.perf_counter()
@@ -329,6 +356,7 @@ def report_dict(result: Triangulated):
         "model": {"images": result.input.num_images, "cameras": len(result.input.cameras),
                   "camera_models": sorted({c.model_name for c in result.input.cameras.values()})},
         "keypoints_per_image": {n: int(b.kp_ptr[k + 1] - b.kp_ptr[k]) for k, n in enumerate(b.names)},
+        "notes": list(result.notes),
         "pairs": {"matched": len(result.pairs), "chosen": result.pairs_how},
         "matches_by_stage": result.stages,
         "tracks": {"built": b.num_points, "refused_joins": result.refused,
@@ -347,13 +375,26 @@ def report_dict(result: Triangulated):
 def summary(result: Triangulated):
     rep = report_dict(result)
     c, r = rep["counts"], rep["reprojection_error_px"]
-    lines = [f"method {rep['method']}, refine {result.options['refine']}: {result.input.num_images} images, "
+    lines = [f"note: {n}" for n in result.notes]
+    lines += [f"method {rep['method']}, refine {result.options['refine']}: {result.input.num_images} images, "
              f"{result.pairs_how}; {c['tracks']} tracks, kept {c['kept']} points ({c['observations']} observations)",
-             "matches by stage (all pairs): " + " -> ".join(f"{k} {v}" for k, v in rep["matches_by_stage"].items())]
+             "matches (all pairs): " + _stage_text(rep["matches_by_stage"])]
     if r["mean"] is not None:
         lines.append(f"reprojection error mean {r['mean']:.3f} px, median {r['median']:.3f} px; "
                      f"{100 * rep['points_with_mean_error_over_2px']:.2f}% of points over 2 px")
     return lines
+
+
+_CHAIN = ("candidates", "mutual", "triangulated", "orientation_scale", "distinct")
+
+
+def _stage_text(stages):
+    """The matcher's chain of stages, then the counts beside it: candidate
+    matches kept unverified, those a third view confirmed, and the two-view
+    ones that went through the deferred checks."""
+    chain = " -> ".join(f"{k} {stages[k]}" for k in _CHAIN if k in stages)
+    rest = ", ".join(f"{k} {v}" for k, v in stages.items() if k not in _CHAIN)
+    return chain + (f"; {rest}" if rest else "")
 
 
 def _report_page(result, rep, path):
@@ -361,7 +402,7 @@ def _report_page(result, rep, path):
     c = rep["counts"]
     rows = [("method", rep["method"]), ("images", f"{result.input.num_images} posed, from {result.options['images']}"),
             ("pairs", result.pairs_how),
-            ("matches by stage (all pairs)", " → ".join(f"{k} {v}" for k, v in result.stages.items())),
+            ("matches (all pairs)", _stage_text(result.stages)),
             ("tracks", f"{c['tracks']} built ({result.refused} joins refused: two keypoints of one image), "
                        f"{c['kept']} kept"),
             ("discarded", ", ".join(f"{k}: {v}" for k, v in c["discarded"].items()) or "none"),
@@ -379,22 +420,37 @@ def _report_page(result, rep, path):
     report.write_html(path, f"angtri triangulate — {rep['method']}", rows, stat_rows, figs, [table], run=rep["run"])
 
 
-def main(*, model, images, output, pairs=None, overwrite=False, progress=None, cancelled=None,
+def main(*, model, images=None, output, pairs=None, overwrite=False, progress=None, cancelled=None,
          **options) -> Triangulated:
-    """Read the posed images of the COLMAP model at `model`, match the images
-    under `images`, triangulate (`compute`'s options) and write the outputs
-    into `output`, whole or not at all. pairs: an hloc-style pairs file."""
-    inputs = (model, images, pairs, options.get("cache"))
-    export.check_target(output, overwrite, inputs)
+    """Read the posed images of `model` (a COLMAP model folder, or
+    nerfstudio's transforms.json or the folder holding it), match the images
+    (under `images`: required for a COLMAP model; for a transforms.json its
+    file paths, or their file names under `images`), triangulate
+    (`compute`'s options) and write the outputs into `output`, whole or not
+    at all. pairs: an hloc-style pairs file."""
     Stage(progress, cancelled, "reading model", 1)
     t0 = time.perf_counter()
-    scene = colmap.read_model(model, points=False)
+    tf = nerfstudio.transforms_path(model)
+    if tf is None and images is None:
+        raise ModelError(f"{model}: a COLMAP model needs --images (the folder holding its images)")
+    inputs = (model, images, pairs, options.get("cache"))
+    export.check_target(output, overwrite, inputs)
+    if tf is not None:
+        tf = nerfstudio.read_transforms(tf, images)
+        scene, image_paths = tf.scene, tf.paths
+        inputs += tuple({p.parent for p in tf.paths})
+        export.check_target(output, overwrite, inputs)
+    else:
+        scene, image_paths = colmap.read_model(model, points=False), images
     pair_names = None if pairs is None else multiview.read_pairs(pairs, scene.names)
     t_read = time.perf_counter() - t0
-    result = compute(scene, images, pairs=pair_names, progress=progress, cancelled=cancelled, **options)
+    result = compute(scene, image_paths, pairs=pair_names, progress=progress, cancelled=cancelled, **options)
     result.timing_s["read"] = t_read
-    result.options.update(model=str(model), pairs=None if pairs is None else str(pairs))
+    result.options.update(model=str(model), pairs=None if pairs is None else str(pairs),
+                          poses="colmap" if tf is None else "nerfstudio")
+    if tf is not None:
+        result = dataclasses.replace(result, notes=tuple(tf.notes))
     Stage(progress, cancelled, "writing outputs", 1)
     with export.atomic_dir(output, overwrite, inputs, cancelled) as tmp:
-        write(result, tmp, cancelled=cancelled)
+        write(result, tmp, transforms=tf, cancelled=cancelled)
     return result

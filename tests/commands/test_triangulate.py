@@ -3,13 +3,14 @@ ground truth (fisheye beyond 90 degrees, 360), a real model against its own
 points, the written model against pycolmap, bad input, the cache."""
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pycolmap
 import pytest
 
 from angtri import synthetic
-from tests.helpers import FIXTURES, cli
+from tests.helpers import FIXTURES, cli, one_error_line
 
 
 def run(*args):
@@ -108,6 +109,31 @@ def test_real_model_lands_on_its_own_points(realdata, tmp_path):
     assert np.median(dist) < 0.005 * extent
 
 
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_phone_video_beats_colmaps_point_triangulator(realdata, tmp_path):
+    """The shared phone video (71 blurred frames, its SfM's poses), defaults:
+    at least 1.5x the 6,475 points COLMAP's point_triangulator builds on the
+    same poses and images, at no more than its 0.809 px mean error, no
+    observation over 4 px, every error recomputed by pycolmap's projection."""
+    d = realdata / "phone_beer_video_colmap"
+    if not d.is_dir():
+        pytest.skip("no phone video")
+    out = tmp_path / "out"
+    p = run(d / "sparse" / "0", "--images", d / "images", "-o", out, "-q")
+    assert p.returncode == 0, p.stderr
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    errs = []
+    for q in rec.points3D.values():
+        for el in q.track.elements:
+            im = rec.images[el.image_id]
+            uv = rec.cameras[im.camera_id].img_from_cam(im.cam_from_world() * q.xyz)
+            errs.append(np.linalg.norm(uv - im.points2D[el.point2D_idx].xy))
+    errs = np.array(errs)
+    assert rec.num_points3D() >= 1.5 * 6475
+    assert errs.mean() <= 0.809 and errs.max() <= 4.0
+
+
 def _bad(tmp_path):
     fx = FIXTURES / "multiview_fisheye"
     cases = {}
@@ -195,3 +221,87 @@ def _pairs_file(tmp_path, text):
     f = tmp_path / "pairs.txt"
     f.write_text(text + "\n")
     return f
+
+
+# --- poses from nerfstudio ---------------------------------------------------------------------
+
+def _points_by_id(sparse):
+    rec = pycolmap.Reconstruction(str(sparse))
+    return np.array([rec.points3D[i].xyz for i in sorted(rec.point3D_ids())])
+
+
+def test_transforms_json_gives_the_colmap_models_points(tmp_path):
+    """The rendered sequence as a COLMAP model and as a transforms.json (its
+    poses written by the OpenGL convention from pycolmap's): the same
+    points; sparse_pc.ply holds them with their colours, and the json copy
+    points at the images from the output folder, ply_file_path set."""
+    import open3d as o3d
+    from tests.io.test_nerfstudio import transforms_from_model
+    fx = FIXTURES / "multiview_fisheye"
+    path = transforms_from_model(fx / "model", fx / "images", tmp_path / "data")
+    p = run(fx / "model", "--images", fx / "images", "-o", tmp_path / "colmap", "-q")
+    assert p.returncode == 0, p.stderr
+    out = tmp_path / "ns"
+    p = run(path.parent, "-o", out)
+    assert p.returncode == 0, p.stderr
+    assert "sparse_pc.ply, transforms.json" in p.stdout
+    a, b = _points_by_id(tmp_path / "colmap" / "sparse"), _points_by_id(out / "sparse")
+    assert len(a) >= 5000 and abs(len(a) - len(b)) <= 0.001 * len(a)
+    if len(a) == len(b):
+        assert np.abs(a - b).max() < 1e-3
+    _, rel, _ = room_errors(fx, out)
+    assert np.median(rel) <= 0.005
+    pc = o3d.io.read_point_cloud(str(out / "sparse_pc.ply"))
+    np.testing.assert_allclose(np.asarray(pc.points), b, atol=1e-5 * np.abs(b).max())
+    ply = o3d.io.read_point_cloud(str(out / "points.ply"))
+    np.testing.assert_array_equal(np.asarray(pc.colors), np.asarray(ply.colors))
+    copy = json.loads((out / "transforms.json").read_text())
+    assert copy["ply_file_path"] == "sparse_pc.ply"
+    src = json.loads(path.read_text())
+    for f0, f1 in zip(src["frames"], copy["frames"]):
+        assert (out / f1["file_path"]).resolve() == (path.parent / f0["file_path"]).resolve()
+        assert f1["transform_matrix"] == f0["transform_matrix"]
+
+
+def test_transforms_json_with_downscaled_images(tmp_path):
+    """nerfstudio's layout: the json for full-size frames, their half-size
+    copies in images_2/ given by --images: intrinsics scaled (and said), the
+    points on the room's walls."""
+    import cv2
+    from tests.io.test_nerfstudio import transforms_from_model
+    fx = FIXTURES / "multiview_fisheye"
+    data = tmp_path / "data"
+    (data / "images_2").mkdir(parents=True)
+    for f in (fx / "images").iterdir():
+        img = cv2.imread(str(f))
+        cv2.imwrite(str(data / "images_2" / f.name), cv2.resize(img, (256, 256), interpolation=cv2.INTER_AREA))
+    path = transforms_from_model(fx / "model", fx / "images", data, scale=1)
+    # the json names images/ (absent): the frames come from --images
+    src = json.loads(path.read_text())
+    for fr in src["frames"]:
+        fr["file_path"] = "images/" + Path(fr["file_path"]).name
+    path.write_text(json.dumps(src))
+    out = tmp_path / "out"
+    p = run(path, "--images", data / "images_2", "-o", out)
+    assert p.returncode == 0, p.stderr
+    assert "note: images are 1/2 of transforms.json's 512x512: intrinsics scaled to 256x256" in p.stdout
+    rec, rel, _ = room_errors(fx, out)
+    assert rec.num_points3D() >= 1000 and np.median(rel) <= 0.01
+    cam = next(iter(rec.cameras.values()))
+    assert (cam.width, cam.height) == (256, 256) and np.allclose(cam.params[:4], [70, 70, 128, 128])
+    # the full-size frames are absent: the copy names the ones read, with their intrinsics
+    copy = json.loads((out / "transforms.json").read_text())
+    for fr in copy["frames"]:
+        assert (out / fr["file_path"]).resolve().parent == (data / "images_2").resolve()
+        assert (fr["w"], fr["h"], fr["fl_x"], fr["cx"]) == (256, 256, 70.0, 128.0)
+    # a size that is no whole fraction of the json's: one line, nothing written
+    cv2.imwrite(str(data / "images_2" / "view1.jpg"), np.zeros((200, 200, 3), np.uint8))
+    p = run(path, "--images", data / "images_2", "-o", tmp_path / "bad", "-q")
+    assert "frame 1: the image is 200x200, the json says 512x512" in one_error_line(p)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_colmap_model_needs_images(tmp_path):
+    fx = FIXTURES / "multiview_fisheye"
+    p = run(fx / "model", "-o", tmp_path / "o", "-q")
+    assert "needs --images" in one_error_line(p) and not (tmp_path / "o").exists()

@@ -1,4 +1,5 @@
 """retriangulate_tracks end to end: against COLMAP's estimator and ground truth, outliers, the pixel bound."""
+import dataclasses
 import math
 
 import numpy as np
@@ -105,3 +106,26 @@ def test_min_track_length_drops_shorter_tracks():
     scene, _ = synthetic_model("pinhole", n_points=200, n_images=6, seed=9)
     r = retriangulate_tracks(scene, min_track_length=6)
     assert (r.n_inliers[r.kept] >= 6).all() and (r.reasons == FEW_INLIERS).any()
+
+
+def test_outlier_ratio_drops_what_its_tracks_median_disowns():
+    """An observation 3 px off in a track whose others reproject within
+    0.1 px is dropped with outlier_ratio 3 (a wrong keypoint of another
+    point), kept without it (under the 4 px bound); clean tracks keep
+    every observation; nothing within the 1.5 px floor is dropped."""
+    from angtri.tracks import OUTLIER_FLOOR_PX
+    scene, truth = synthetic_model("pinhole", n_points=100, n_images=6, seed=11, point_noise=0.0,
+                                   pixel_noise=0.05)
+    k = int(np.argmax(scene.track_lengths))
+    o = scene.track_ptr[k]
+    kp = scene.kp_xy.copy()
+    kp[scene.kp_ptr[scene.track_image[o]] + scene.track_kp[o]] += [3.0, 0.0]
+    moved = dataclasses.replace(scene, kp_xy=kp)
+    loose = retriangulate_tracks(moved, max_reproj_error=4.0)
+    strict = retriangulate_tracks(moved, max_reproj_error=4.0, outlier_ratio=3.0)
+    assert loose.inlier[o] and not strict.inlier[o] and strict.kept[k]
+    others = np.ones(moved.num_observations, bool)
+    others[o] = False
+    np.testing.assert_array_equal(strict.inlier[others], loose.inlier[others])
+    e = reprojection_errors(moved, np.nan_to_num(strict.points))
+    assert (e[strict.inlier] <= OUTLIER_FLOOR_PX).all()
