@@ -349,8 +349,8 @@ def extract(scene, images: ImageCache, store, *, features="sift", max_features=N
     `io.h5.FeatureStore`), those it already holds skipped; up to `threads`
     images at a time (OpenCV's detectors release the GIL and run on one
     core each), as many as FEATURE_MEMORY holds (`matching.sift_bytes`).
-    max_features: keypoints per image (default: `matching.keypoint_budget`
-    of its size).
+    max_features: keypoints per image (default: SIFT's
+    `matching.keypoint_budget` of its size, the others' 8192).
     Returns the number of keypoints per row."""
     from concurrent.futures import ThreadPoolExecutor
     largest = max(matching.sift_bytes(c.width, c.height) for c in scene.cameras.values())
@@ -359,7 +359,7 @@ def extract(scene, images: ImageCache, store, *, features="sift", max_features=N
     def work(row):
         img = images.bgr(row)
         h, w = img.shape[:2]
-        n = max_features if max_features is not None else matching.keypoint_budget(w, h)
+        n = max_features if max_features is not None or features != "sift" else matching.keypoint_budget(w, h)
         return matching.features(img, features, n), (w, h)
     stage = Stage(progress, cancelled, "features", scene.num_images)
     todo = [row for row, name in enumerate(scene.names) if name not in store]

@@ -113,7 +113,8 @@ def _matcher_options(p):
                    "(angtri 0.1)")
     p.add_argument("--max-features", type=_positive_int, default=None, metavar="N",
                    help="keypoints per image, strongest first (default: 32768 for SIFT, 8192 "
-                   "otherwise). SIFT runs on the image enlarged to a longer side of 1600 px, by at "
+                   "otherwise; triangulate's SIFT: by image size, 3,760 at 480x270 up to 32768 from "
+                   "1600x1200, enough for each keypoint's epipolar band to hold ~128 others). SIFT runs on the image enlarged to a longer side of 1600 px, by at "
                    "most x2 (finer, more repeatable keypoints on small images)")
     p.add_argument("--epipolar-px", type=_positive_float, default=2.0, metavar="PX",
                    help="matching tolerance: how far (in pixels at the image centre) a ray may "

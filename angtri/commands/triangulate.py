@@ -98,7 +98,8 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
             raise ValueError(f"{len(paths)} image paths for {scene.num_images} images")
         missing = [str(p) for p in paths.values() if not p.is_file()]
     if missing:
-        raise ModelError(f"{images}: {len(missing)} of the {scene.num_images} posed images not found "
+        where = images if isinstance(images, (str, os.PathLike)) else _folder_of(paths)
+        raise ModelError(f"{where}: {len(missing)} of the {scene.num_images} posed images not found "
                          f"({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''})")
     import cv2
     for p in paths.values():
