@@ -125,7 +125,7 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
                                  progress=progress, cancelled=cancelled)
         timing["features"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        found, stages = multiview.match_pairs(
+        found, _ = multiview.match_pairs(
             scene, pair_rows, image_cache, ms, method=method, max_error=max_error, min_parallax=min_parallax,
             epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, progress=progress, cancelled=cancelled)
         timing["match"] = time.perf_counter() - t0
@@ -134,15 +134,16 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
         # where it passes every stage of the matcher (the last ones needed
         # only for what is not confirmed)
         t0 = time.perf_counter()
-        a, b, _, _ = multiview.flat_matches(n_kp, found)
+        a, b, cost, _ = multiview.flat_matches(n_kp, found)
         third = multiview.third_view_confirmed(n_kp, a, b)
         multiview.verify_pairs(scene, found, third, image_cache, ms, method=method, max_error=max_error,
                                min_parallax=min_parallax, progress=progress, cancelled=cancelled)
         timing["verify"] = time.perf_counter() - t0
-        stages = multiview.stage_counts(scene, pair_rows, ms)
+        stages = multiview.stage_counts(scene, pair_rows, ms)   # with the deferred checks' counts
         t0 = time.perf_counter()
         with_kp = scene.with_keypoints([fs.get(name).xy for name in scene.names])
-        a, b, cost, ver = multiview.flat_matches(n_kp, found)
+        # the verified flags as verify_pairs left them (the matches are as they were)
+        ver = np.concatenate([np.asarray(m[5], bool) for m in found]) if found else np.empty(0, bool)
         ok = ver | third
         stages["third_view_confirmed"] = int(third.sum())
         timing["tracks"] = time.perf_counter() - t0
