@@ -90,12 +90,12 @@ def upsample_factor(width, height):
     return float(min(2.0, max(1.0, UPSAMPLE_TO / longer)))
 
 
-def sift_bytes(width, height):
+def sift_bytes(width, height, at_most=2.0):
     """About the memory OpenCV's SIFT takes for an image, enlarged or
-    shrunk by `upsample_factor`: 56 bytes per pixel of its doubled first
-    octave (float32 Gaussian and difference levels, gradients; 1.37 GB
-    measured for a 3072x2048 image)."""
-    f = upsample_factor(width, height)
+    shrunk by `upsample_factor` (enlarged by `at_most` at most): 56 bytes
+    per pixel of its doubled first octave (float32 Gaussian and difference
+    levels, gradients; 1.37 GB measured for a 3072x2048 image)."""
+    f = min(upsample_factor(width, height), at_most)
     return 56 * (2 * f * width) * (2 * f * height)
 
 
@@ -105,7 +105,7 @@ def keypoint_budget(width, height):
     CANDIDATES_PER_KEYPOINT others, on average, within +-BUDGET_BAND_PX of
     its epipolar line (a line about the image diagonal long), in the
     strongest first. Matching a pair costs keypoints x candidates, so this
-    grows as the square root of the area (3,760 at 480x270, 20,000 at
+    grows as the square root of the area (7,530 at 480x270, 20,000 at
     720x1280, 32,768 from 1600x1200 up) and caps the textured small frames
     of a video, where SIFT on the enlarged image finds 12-30 thousand: on
     Lund door at 480x717, 12,800 of them give 2.5x fewer points than
@@ -177,21 +177,17 @@ def features(img, kind="sift", max_features=None, upsample=None) -> Features:
 # --- stage 1-2: candidates along the epipolar planes, mutual best ------------------
 
 @njit(cache=True, inline="always")
-def _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q_is_0, q, k):
-    """The L1 test and the cheirality test of query q against target k."""
+def _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q, k):
+    """The L1 test and the cheirality test of query q (image 0) against
+    target k (image 1); both symmetric in the two."""
     triple = cq[q, 0] * mk[k, 0] + cq[q, 1] * mk[k, 1] + cq[q, 2] * mk[k, 2]
     if abs(triple) > sin_tol * max(sq[q], sk[k]):
         return False
     # z = m1 x m0: the closest points of the two rays have depths of the
     # signs of z . (t x m1) (ray 0) and z . (t x m0) (ray 1).
-    if q_is_0:
-        z0 = mk[k, 1] * mq[q, 2] - mk[k, 2] * mq[q, 1]
-        z1 = mk[k, 2] * mq[q, 0] - mk[k, 0] * mq[q, 2]
-        z2 = mk[k, 0] * mq[q, 1] - mk[k, 1] * mq[q, 0]
-    else:
-        z0 = mq[q, 1] * mk[k, 2] - mq[q, 2] * mk[k, 1]
-        z1 = mq[q, 2] * mk[k, 0] - mq[q, 0] * mk[k, 2]
-        z2 = mq[q, 0] * mk[k, 1] - mq[q, 1] * mk[k, 0]
+    z0 = mk[k, 1] * mq[q, 2] - mk[k, 2] * mq[q, 1]
+    z1 = mk[k, 2] * mq[q, 0] - mk[k, 0] * mq[q, 2]
+    z2 = mk[k, 0] * mq[q, 1] - mk[k, 1] * mq[q, 0]
     if z0 * z0 + z1 * z1 + z2 * z2 > sin_far * sin_far:
         ck0 = t[1] * mk[k, 2] - t[2] * mk[k, 1]
         ck1 = t[2] * mk[k, 0] - t[0] * mk[k, 2]
@@ -216,52 +212,81 @@ def _dist(dq, dk, q, k):
 
 @njit(parallel=True, cache=True)
 def _best_two(mq, cq, sq, phq, mk, sk, blocks, block_s, phk, t, dq, dk,
-              sin_tol, sin_far, q_is_0, order, out_best, out_d1, out_d2, out_n):
-    """For each query ray its two nearest candidates by descriptor (squared
-    L2) and its number of candidates. The targets (mk, sk, dk, phk) come in
-    blocks (rows blocks[b]:blocks[b+1]) of |t x m| >= block_s[b], each sorted
-    by epipolar-plane angle phk in [0, pi): a candidate of a query lies
-    within asin(sin_tol / min(|t x m_q|, block_s[b])) of its plane angle
-    (the L1 test below, with |t x m_k| >= block_s[b]), so each block is
-    visited in that window only, over contiguous rows. The queries are
-    taken in `order` (by plane angle: neighbours read the same targets, from
-    the cache rather than memory)."""
-    for i in prange(mq.shape[0]):
-        q = order[i]
-        best, d1, d2, n = -1, np.inf, np.inf, 0
-        for blk in range(len(blocks) - 1):
-            lo_row, hi_row = blocks[blk], blocks[blk + 1]
-            if hi_row == lo_row:
-                continue
-            b = sin_tol / max(min(sq[q], block_s[blk]), 1e-300)
-            if b >= 1.0:
-                ranges = ((-1.0, 4.0), (0.0, 0.0))
-            else:
-                w = math.asin(b)
-                lo, hi = phq[q] - w, phq[q] + w
-                if lo < 0:
-                    ranges = ((0.0, hi), (lo + np.pi, 4.0))
-                elif hi > np.pi:
-                    ranges = ((lo, 4.0), (0.0, hi - np.pi))
-                else:
-                    ranges = ((lo, hi), (0.0, 0.0))
-            ph = phk[lo_row:hi_row]
-            for r in range(2):
-                a, z = ranges[r]
-                if not z > a:
+              sin_tol, sin_far, order, chunks, out_best, out_d1, out_d2, out_n, rev_best, rev_d1, rev_d2, rev_n):
+    """For each query ray (image 0) and each target ray (image 1) its two
+    nearest candidates in the other image by descriptor (squared L2) and
+    its number of candidates, from one pass over the candidate pairs (the
+    test is symmetric: the same pairs from either side). The targets (mk,
+    sk, dk, phk) come in blocks (rows blocks[b]:blocks[b+1]) of |t x m| >=
+    block_s[b], each sorted by epipolar-plane angle phk in [0, pi): a
+    candidate of a query lies within asin(sin_tol / min(|t x m_q|,
+    block_s[b])) of its plane angle (the L1 test below, with |t x m_k| >=
+    block_s[b]), so each block is visited in that window only, over
+    contiguous rows. The queries are taken in `order` (by plane angle:
+    neighbours read the same targets, from the cache rather than memory),
+    split into `chunks` runs on the threads, each with its own best two of
+    the targets, merged in order at the end (the result does not depend on
+    the number of threads)."""
+    NQ, NK = mq.shape[0], mk.shape[0]
+    cb = np.full((chunks, NK), -1, np.int64)
+    c1 = np.full((chunks, NK), np.inf)
+    c2 = np.full((chunks, NK), np.inf)
+    cn = np.zeros((chunks, NK), np.int64)
+    for c in prange(chunks):
+        for i in range(c * NQ // chunks, (c + 1) * NQ // chunks):
+            q = order[i]
+            best, d1, d2, n = -1, np.inf, np.inf, 0
+            for blk in range(len(blocks) - 1):
+                lo_row, hi_row = blocks[blk], blocks[blk + 1]
+                if hi_row == lo_row:
                     continue
-                k0 = lo_row + np.searchsorted(ph, a)
-                k1 = lo_row + np.searchsorted(ph, z, side="right")
-                for k in range(k0, k1):
-                    if not _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q_is_0, q, k):
+                b = sin_tol / max(min(sq[q], block_s[blk]), 1e-300)
+                if b >= 1.0:
+                    ranges = ((-1.0, 4.0), (0.0, 0.0))
+                else:
+                    w = math.asin(b)
+                    lo, hi = phq[q] - w, phq[q] + w
+                    if lo < 0:
+                        ranges = ((0.0, hi), (lo + np.pi, 4.0))
+                    elif hi > np.pi:
+                        ranges = ((lo, 4.0), (0.0, hi - np.pi))
+                    else:
+                        ranges = ((lo, hi), (0.0, 0.0))
+                ph = phk[lo_row:hi_row]
+                for r in range(2):
+                    a, z = ranges[r]
+                    if not z > a:
                         continue
-                    n += 1
-                    d = _dist(dq, dk, q, k)
-                    if d < d1:
-                        best, d2, d1 = k, d1, d
-                    elif d < d2:
-                        d2 = d
-        out_best[q], out_d1[q], out_d2[q], out_n[q] = best, d1, d2, n
+                    k0 = lo_row + np.searchsorted(ph, a)
+                    k1 = lo_row + np.searchsorted(ph, z, side="right")
+                    for k in range(k0, k1):
+                        if not _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q, k):
+                            continue
+                        n += 1
+                        d = _dist(dq, dk, q, k)
+                        if d < d1:
+                            best, d2, d1 = k, d1, d
+                        elif d < d2:
+                            d2 = d
+                        cn[c, k] += 1
+                        if d < c1[c, k]:
+                            cb[c, k], c2[c, k], c1[c, k] = q, c1[c, k], d
+                        elif d < c2[c, k]:
+                            c2[c, k] = d
+            out_best[q], out_d1[q], out_d2[q], out_n[q] = best, d1, d2, n
+    for k in prange(NK):
+        best, d1, d2, n = -1, np.inf, np.inf, 0
+        for c in range(chunks):
+            n += cn[c, k]
+            if c1[c, k] < d1:
+                d2 = min(d1, c2[c, k])
+                best, d1 = cb[c, k], c1[c, k]
+            elif c1[c, k] < d2:
+                d2 = c1[c, k]
+        rev_best[k], rev_d1[k], rev_d2[k], rev_n[k] = best, d1, d2, n
+
+
+CHUNKED_FROM = 2048   # query keypoints from which `_best_two` splits them over the threads
 
 
 def _plane_angles(c, t):
@@ -303,21 +328,24 @@ def epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.7, binary=False, with_rati
     # tiers of |t x m| (sine of the angle to the epipole): a tight window
     # for the many rays far from the epipole, a wider one for the few near it
     tiers = np.array([0.5, 0.1, min(0.1, 20 * sin_tol), 0.0])
+    n0_, n1_ = len(m0), len(m1)
+    tier = np.searchsorted(-tiers, -np.nan_to_num(s1), side="left")   # s1 >= tiers[tier]
+    perm = np.lexsort((ph1, tier))
+    blocks = np.searchsorted(tier[perm], np.arange(len(tiers) + 1)).astype(np.int64)
+    b0, e10, e20, cnt0 = np.full(n0_, -1, np.int64), np.full(n0_, np.inf), np.full(n0_, np.inf), np.zeros(n0_, np.int64)
+    b1, e11, e21, cnt1 = np.full(n1_, -1, np.int64), np.full(n1_, np.inf), np.full(n1_, np.inf), np.zeros(n1_, np.int64)
+    if n0_ and n1_:
+        import numba
+        chunks = min(16, numba.get_num_threads() * 4) if n0_ >= CHUNKED_FROM else 1
+        _best_two(m0, np.ascontiguousarray(c0), s0, ph0, m1[perm], s1[perm], blocks, tiers,
+                  np.ascontiguousarray(ph1[perm]), t, d0, d1[perm], sin_tol, sin_far,
+                  np.argsort(ph0, kind="stable"), chunks, b0, e10, e20, cnt0, b1, e11, e21, cnt1)
+        b0 = np.where(b0 >= 0, perm[np.maximum(b0, 0)], -1)
+        inv = np.empty(n1_, np.int64)
+        inv[perm] = np.arange(n1_)
+        b1, e11, e21, cnt1 = b1[inv], e11[inv], e21[inv], cnt1[inv]
     out = []
-    for mq, cq, sq, pq, mk, sk, pk, dq, dk, q0 in ((m0, c0, s0, ph0, m1, s1, ph1, d0, d1, True),
-                                                   (m1, c1, s1, ph1, m0, s0, ph0, d1, d0, False)):
-        n = len(mq)
-        tier = np.searchsorted(-tiers, -np.nan_to_num(sk), side="left")   # sk >= tiers[tier]
-        perm = np.lexsort((pk, tier))
-        blocks = np.searchsorted(tier[perm], np.arange(len(tiers) + 1)).astype(np.int64)
-        best, e1, e2, cnt = np.empty(n, np.int64), np.empty(n), np.empty(n), np.empty(n, np.int64)
-        if n and len(mk):
-            _best_two(mq, np.ascontiguousarray(cq), sq, pq, mk[perm], sk[perm], blocks, tiers,
-                      np.ascontiguousarray(pk[perm]), t, dq, dk[perm],
-                      sin_tol, sin_far, q0, np.argsort(pq, kind="stable"), best, e1, e2, cnt)
-            best = np.where(best >= 0, perm[np.maximum(best, 0)], -1)
-        else:
-            best[:], cnt[:] = -1, 0
+    for best, e1, e2, cnt in ((b0, e10, e20, cnt0), (b1, e11, e21, cnt1)):
         # Lowe's ratio on distances: squared L2 for float descriptors,
         # Hamming (the squared L2 of the unpacked bits) for binary ones.
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -393,7 +421,8 @@ def orientation_scale_residuals(f0, f1, i0, i1, J, k=8):
     ok_t = np.isfinite(dth)
     c, s = np.where(ok_t, np.cos(dth), 0)[nb].sum(1), np.where(ok_t, np.sin(dth), 0)[nb].sum(1)
     dth = _wrap(dth - np.arctan2(s, c))
-    dls = dls - np.nanmedian(dls[nb], axis=1)
+    near = dls[nb]
+    dls = dls - (np.median(near, axis=1) if np.isfinite(near).all() else np.nanmedian(near, axis=1))
     return dth, dls
 
 
@@ -576,8 +605,11 @@ def _first_of_each(xy0, xy1):
     """Rows holding the first match of each distinct pixel pair, in order."""
     if not len(xy0):
         return np.empty(0, np.int64)
-    _, first = np.unique(np.round(np.column_stack([xy0, xy1]), 2), axis=0, return_index=True)
-    return np.sort(first)
+    key = np.round(np.column_stack([xy0, xy1]), 2)
+    order = np.lexsort(key.T[::-1])
+    k = key[order]
+    new = np.r_[True, (k[1:] != k[:-1]).any(1)]
+    return np.sort(order[new])
 
 @dataclass
 class PairMatches:

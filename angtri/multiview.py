@@ -15,7 +15,7 @@ from numba import njit, prange
 
 from . import matching
 from .cameras import cam_rays, project
-from .control import Stage
+from .control import Stage, checkpoint
 from .io.colmap import ModelError
 
 ALL_PAIRS_UP_TO = 20      # images: every pair is matched up to this many
@@ -340,140 +340,175 @@ class ImageCache:
         return self._get(("rays", row), lambda: cam_rays(self.scene.camera(row), self.features(row).xy))
 
 
-FEATURE_MEMORY = 3 * 2**30   # bytes the detectors may take at once (`extract`'s threads)
+FEATURE_MEMORY = 3 * 2**30   # bytes the detectors may take at once (`extract`'s threads or processes)
+FEATURE_PROCESSES_FROM = 8   # images to detect from which `extract` starts processes (else threads)
+# SIFT's input enlarged by at most this much here (`matching.upsample_factor`
+# allows x2, as `pair` takes it): SIFT's cost grows with the enlarged area,
+# twice from x1.41 to x2, while on the shared scenes resized to 480 px wide
+# the points grew by 0.96-1.27x (Lund door, the phone video, Fountain-P11);
+# in a sequence the time is paid per image, and tracks across the views add
+# what the finer keypoints add to one pair. Frames from 1130 px (longer
+# side) up are not affected.
+UPSAMPLE_MAX = 2 ** 0.5
+
+
+def _detect(context, row, *, features, max_features):
+    """(matching.features of image row `row`, its (width, height))."""
+    img = context[1].bgr(row)
+    h, w = img.shape[:2]
+    n = max_features if max_features is not None or features != "sift" else matching.keypoint_budget(w, h)
+    up = min(matching.upsample_factor(w, h), UPSAMPLE_MAX) if features == "sift" else 1.0
+    return matching.features(img, features, n, upsample=up), (w, h)
+
+
+def _detect_rows(context, rows, *, threads, features, max_features):
+    """`_detect` of each of `rows` on `threads` threads (OpenCV's detectors
+    release the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(threads, thread_name_prefix="angtri-features") as pool:
+        return list(pool.map(lambda r: _detect(context, r, features=features, max_features=max_features), rows))
 
 
 def extract(scene, images: ImageCache, store, *, features="sift", max_features=None, progress=None,
-            cancelled=None, threads=2):
+            cancelled=None, workers=1):
     """Features of every image row of `scene` into `store` (an
-    `io.h5.FeatureStore`), those it already holds skipped; up to `threads`
-    images at a time (OpenCV's detectors release the GIL and run on one
-    core each), as many as FEATURE_MEMORY holds (`matching.sift_bytes`).
+    `io.h5.FeatureStore`), those it already holds skipped, on max(workers,
+    2) threads (OpenCV's detectors release the GIL; two SIFT processes on
+    this 2-core VM ran at 1.2x one, two threads at 2x), as many at a time as
+    FEATURE_MEMORY holds (`matching.sift_bytes`). With workers > 1 and
+    FEATURE_PROCESSES_FROM images or more, the threads run in a worker
+    process of their own that ends with this stage: the memory SIFT took
+    (glibc keeps a thread's heap for reuse, 450 MB after the phone video's
+    71 frames) goes back to the system before the pair stages.
     max_features: keypoints per image (default: SIFT's
-    `matching.keypoint_budget` of its size, the others' 8192).
-    Returns the number of keypoints per row."""
-    from concurrent.futures import ThreadPoolExecutor
-    largest = max(matching.sift_bytes(c.width, c.height) for c in scene.cameras.values())
-    threads = int(max(1, min(threads, FEATURE_MEMORY // largest)))
-
-    def work(row):
-        img = images.bgr(row)
-        h, w = img.shape[:2]
-        n = max_features if max_features is not None or features != "sift" else matching.keypoint_budget(w, h)
-        return matching.features(img, features, n), (w, h)
+    `matching.keypoint_budget` of its size, the others' 8192). Returns the
+    number of keypoints per row."""
+    from functools import partial
+    from . import _pool
+    largest = max(matching.sift_bytes(c.width, c.height, UPSAMPLE_MAX) for c in scene.cameras.values())
+    threads = int(max(1, min(max(workers, 2), FEATURE_MEMORY // largest)))
+    fn = partial(_detect_rows, threads=threads, features=features, max_features=max_features)
     stage = Stage(progress, cancelled, "features", scene.num_images)
     todo = [row for row, name in enumerate(scene.names) if name not in store]
-    with ThreadPoolExecutor(threads, thread_name_prefix="angtri-features") as pool:
-        try:
-            for row, (f, size) in zip(todo, pool.map(work, todo)):
+    chunks = [todo[k:k + 8 * threads] for k in range(0, len(todo), 8 * threads)]
+    away = workers > 1 and len(todo) >= FEATURE_PROCESSES_FROM
+    with _pool.Workers(images, 1, features=False, min_items=1, here=not away) as pool:
+        for rows, outs in zip(chunks, pool.map(fn, chunks, _Steps(stage), chunksize=1)):
+            for row, (f, size) in zip(rows, outs):
                 store.put(scene.names[row], f, size)
                 stage.step()
-        finally:
-            pool.shutdown(cancel_futures=True)
     store.flush()
     return [store.count(name) for name in scene.names]
 
 
-def match_pairs(scene, pairs, images: ImageCache, store, *, method, max_error, min_parallax, epipolar_px, ratio,
-                matcher, candidates=True, progress=None, cancelled=None, threads=2):
+class _Steps:
+    """A stage whose steps are counted elsewhere: only cancellation."""
+
+    def __init__(self, stage):
+        self.stage = stage
+
+    def step(self, n=1):
+        checkpoint(self.stage.cancelled)
+
+
+def _match_pair(context, pair, *, method, max_error, min_parallax, epipolar_px, ratio, matcher, candidates):
+    """`matching.match` of the image row pair `pair` with its relative pose,
+    its dense check deferred, as `MatchStore.put` takes it."""
+    scene, images = context
+    a, b = pair
+    fa, fb = images.features(a), images.features(b)
+    if not np.linalg.norm(scene.centres[a] - scene.centres[b]) > 0:   # one centre: nothing to triangulate
+        return len(fa), np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0), np.empty(0, bool), {}, None
+    (Ra, ta), (Rb, tb) = scene.pose(a), scene.pose(b)
+    R = Rb @ Ra.T
+    m = matching.match(fa, fb, scene.camera(a), scene.camera(b), R, tb - R @ ta,
+                       rays=(images.rays(a), images.rays(b)), method=method, max_error=max_error,
+                       min_parallax=min_parallax, epipolar_px=epipolar_px, ratio=ratio, matcher=matcher,
+                       candidates=candidates, defer_dense=True)
+    return (len(fa), m.i0, m.i1, m.result.errors.sum(1), m.verified,
+            {k: int(v) for k, v in m.stages.items() if k != "keypoints"}, m.pending)
+
+
+def match_pairs(scene, pairs, workers, store, *, method, max_error, min_parallax, epipolar_px, ratio,
+                matcher, candidates=True, progress=None, cancelled=None):
     """Match the image row pairs `pairs` with their known relative poses
     (`matching.match`, with its unverified candidates, its last stages
     deferred: `verify_pairs`) into `store` (an `io.h5.MatchStore`), those it
-    already holds skipped; `threads` pairs at a time (the kernels release
-    the GIL). images: an ImageCache with the feature store. Returns
-    ([(a, i0, b, i1, error, verified)] per pair with matches, {stage:
-    matches summed over the pairs})."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    def work(pair):
-        a, b = pair
-        fa, fb = images.features(a), images.features(b)
-        if not np.linalg.norm(scene.centres[a] - scene.centres[b]) > 0:   # one centre: nothing to triangulate
-            return len(fa), np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0), np.empty(0, bool), {}, None
-        (Ra, ta), (Rb, tb) = scene.pose(a), scene.pose(b)
-        R = Rb @ Ra.T
-        up = matching.dense_factor(fa, fb, scene.camera(a), scene.camera(b))
-        m = matching.match(fa, fb, scene.camera(a), scene.camera(b), R, tb - R @ ta,
-                           rays=(images.rays(a), images.rays(b)), method=method, max_error=max_error,
-                           min_parallax=min_parallax, epipolar_px=epipolar_px, ratio=ratio, matcher=matcher,
-                           candidates=candidates, defer_dense=True)
-        return (len(fa), m.i0, m.i1, m.result.errors.sum(1), m.verified,
-                {k: int(v) for k, v in m.stages.items() if k != "keypoints"}, m.pending)
-
-    stage = Stage(progress, cancelled, "matching", len(pairs))
+    already holds skipped; workers: a `_pool.Workers` (over an ImageCache of
+    the scene with its feature store). Returns [(a, i0, b, i1, error,
+    verified)] per pair with matches."""
+    from functools import partial
+    fn = partial(_match_pair, method=method, max_error=max_error, min_parallax=min_parallax,
+                 epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, candidates=candidates)
     todo = [p for p in pairs if (scene.names[p[0]], scene.names[p[1]]) not in store]
-    with ThreadPoolExecutor(threads, thread_name_prefix="angtri-match") as pool:
-        try:
-            for pair, out in zip(todo, pool.map(work, todo)):
-                store.put((scene.names[pair[0]], scene.names[pair[1]]), *out)
-                stage.step()
-        finally:
-            pool.shutdown(cancel_futures=True)
-    found, stages = [], {}
+    stage = Stage(progress, cancelled, "matching", len(pairs))
+    stage.done = len(pairs) - len(todo)
+    new = {}
+    for pair, out in zip(todo, workers.map(fn, todo, stage)):
+        store.put((scene.names[pair[0]], scene.names[pair[1]]), *out)
+        if len(out[1]):
+            order = np.argsort(out[1], kind="stable")   # by keypoint of image 0, as the store gives them back
+            new[pair] = out[1][order], out[2][order], out[3][order], out[4][order]
+    found = []
     for a, b in pairs:
-        i0, i1, err, verified, st = store.get((scene.names[a], scene.names[b]))
-        for k, v in st.items():
-            stages[k] = stages.get(k, 0) + v
+        i0, i1, err, verified = new[(a, b)] if (a, b) in new else store.get((scene.names[a], scene.names[b]))[:4]
         if len(i0):
             found.append((a, i0, b, i1, err, verified))
-    stage.done = len(pairs) - 1
-    stage.step()
     store.flush()
-    return found, stages
+    return found
 
 
 def stage_counts(scene, pairs, store):
     """{stage: matches left after it} summed over the pairs in `store`."""
     stages = {}
     for a, b in pairs:
-        for k, v in store.get((scene.names[a], scene.names[b]))[4].items():
+        for k, v in store.stages((scene.names[a], scene.names[b])).items():
             stages[k] = stages.get(k, 0) + v
     return stages
 
 
-def verify_pairs(scene, found, confirmed, images: ImageCache, store, *, method, max_error, min_parallax,
-                 progress=None, cancelled=None, threads=2):
+def _verify_pair(context, item, *, method, max_error, min_parallax):
+    """`matching.verify_dense` of the matches `need` of one pair's `found`
+    entry; (verified (K,), the stage counts)."""
+    from .twoview import triangulate
+    scene, images = context
+    (a, i0, b, i1, err, verified), need, confirmed = item
+    fa, fb = images.features(a), images.features(b)
+    (Ra, ta), (Rb, tb) = scene.pose(a), scene.pose(b)
+    R = Rb @ Ra.T
+    t = tb - R @ ta
+    res = triangulate(images.rays(a)[i0], images.rays(b)[i1], R, t, method, max_error=max_error,
+                      min_parallax=min_parallax)
+    pm = matching.PairMatches(i0, i1, (res.points - t) @ R, res)
+    up = matching.dense_factor(fa, fb, scene.camera(a), scene.camera(b))
+    ok = matching.verify_dense(pm, fa, fb, scene.camera(a), scene.camera(b), R, t,
+                               (images.dense(a, up), images.dense(b, up)), need, confirmed)
+    out = np.asarray(verified, bool).copy()
+    out[need] = ok
+    return out, {"pending_unconfirmed": len(need), "dense_and_depth_support": int(ok.sum())}
+
+
+def verify_pairs(scene, found, confirmed, workers, store, *, method, max_error, min_parallax,
+                 progress=None, cancelled=None):
     """The matcher's deferred last stages (`matching.verify_dense`: the dense
     check, the depth support) for the pending matches of `found` (as
     `match_pairs` returns them) that no third view confirms (`confirmed`,
     bool per match of `found` in order): only a point seen in two views
-    needs them. Updates `store` and the verified flags in `found`."""
-    from concurrent.futures import ThreadPoolExecutor
-    from .twoview import triangulate
+    needs them; workers: a `_pool.Workers`. Updates `store` and the
+    verified flags in `found`."""
+    from functools import partial
     offsets = np.cumsum([0] + [len(m[1]) for m in found])
-
-    def work(n):
-        a, i0, b, i1, err, verified = found[n]
-        key = (scene.names[a], scene.names[b])
-        pending = store.pending(key)
-        need = np.flatnonzero(pending & ~confirmed[offsets[n]:offsets[n + 1]])
-        if not pending.any():
-            return None
-        fa, fb = images.features(a), images.features(b)
-        (Ra, ta), (Rb, tb) = scene.pose(a), scene.pose(b)
-        R = Rb @ Ra.T
-        t = tb - R @ ta
-        res = triangulate(images.rays(a)[i0], images.rays(b)[i1], R, t, method, max_error=max_error,
-                          min_parallax=min_parallax)
-        pm = matching.PairMatches(i0, i1, (res.points - t) @ R, res)
-        up = matching.dense_factor(fa, fb, scene.camera(a), scene.camera(b))
-        ok = matching.verify_dense(pm, fa, fb, scene.camera(a), scene.camera(b), R, t,
-                                   (images.dense(a, up), images.dense(b, up)), need,
-                                   confirmed[offsets[n]:offsets[n + 1]])
-        out = verified.copy()
-        out[need] = ok
-        return out, {"pending_unconfirmed": len(need), "dense_and_depth_support": int(ok.sum())}
-
-    todo = [n for n, m in enumerate(found) if store.pending((scene.names[m[0]], scene.names[m[2]])).any()]
+    todo, items = [], []
+    for n, (a, i0, b, i1, err, verified) in enumerate(found):
+        pending = store.pending((scene.names[a], scene.names[b]))
+        if pending.any():
+            conf = confirmed[offsets[n]:offsets[n + 1]]
+            todo.append(n)
+            items.append((found[n], np.flatnonzero(pending & ~conf), conf))
+    fn = partial(_verify_pair, method=method, max_error=max_error, min_parallax=min_parallax)
     stage = Stage(progress, cancelled, "verifying", len(todo))
-    with ThreadPoolExecutor(threads, thread_name_prefix="angtri-verify") as pool:
-        try:
-            for n, out in zip(todo, pool.map(work, todo)):
-                if out is not None:
-                    a, i0, b, i1, err, _ = found[n]
-                    store.set_verified((scene.names[a], scene.names[b]), *out)
-                    found[n] = (a, i0, b, i1, err, out[0])
-                stage.step()
-        finally:
-            pool.shutdown(cancel_futures=True)
+    for n, out in zip(todo, workers.map(fn, items, stage)):
+        a, i0, b, i1, err, _ = found[n]
+        store.set_verified((scene.names[a], scene.names[b]), *out)
+        found[n] = (a, i0, b, i1, err, out[0])
     store.flush()

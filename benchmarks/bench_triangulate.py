@@ -3,10 +3,13 @@ COLMAP's point_triangulator on the same poses and images
 (../shared/tools/peer_point_triangulator.py, two-view tracks kept), both run
 here one after the other and scored alike on the written models: points,
 mean / median reprojection error (pixels, recomputed by pycolmap from the
-model), observations over 4 px, wall time and peak memory of each command.
+model), observations over 4 px, wall time and peak memory of each command
+(the peak of its process tree's proportional set size: angtri's worker
+processes included, their shared pages once).
 
 Run: make bench, or python benchmarks/bench_triangulate.py [--no-peer]
-[--scene NAME ...] (skips what ../shared/realdata lacks)."""
+[--scene NAME ...] [--width 480] (skips what ../shared/realdata lacks;
+--width: small-frame copies, images and cameras resized)."""
 import argparse
 import os
 import subprocess
@@ -24,19 +27,47 @@ from angtri import datasets
 ROOT = Path(__file__).resolve().parents[1]
 REAL = Path(os.environ.get("ANGTRI_REALDATA", ROOT.parent / "shared" / "realdata"))
 PEER = Path(os.environ.get("ANGTRI_TOOLS", ROOT.parent / "shared" / "tools")) / "peer_point_triangulator.py"
-# a child's peak resident memory: the only child of a small wrapper
-TIMED = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
-         "rc = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE).returncode; "
-         "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, rc)")
+def _tree_pss_kb(pid):
+    """Proportional set size (kB) of process `pid` and all its descendants
+    (angtri's worker processes): shared pages counted once in all."""
+    parent = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                pass
+    tree, grew = {pid}, True
+    while grew:
+        new = {p for p, pp in parent.items() if pp in tree} - tree
+        grew, tree = bool(new), tree | new
+    total = 0
+    for p in tree:
+        try:
+            for line in Path(f"/proc/{p}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    total += int(line.split()[1])
+        except OSError:
+            pass
+    return total
 
 
 def timed(cmd):
-    """(wall s, peak MB) of the command, or SystemExit with its stderr."""
-    p = subprocess.run([sys.executable, "-c", TIMED, *map(str, cmd)], capture_output=True, text=True)
-    wall, kb, rc = p.stdout.split()
-    if int(rc):
-        raise SystemExit(f"{cmd[0]} failed: {p.stderr[-2000:]}")
-    return float(wall), int(kb) / 1024
+    """(wall s, peak MB) of the command, the peak of its process tree's
+    proportional set size sampled every 0.1 s; or SystemExit with its stderr."""
+    with tempfile.TemporaryFile() as log:
+        t = time.perf_counter()
+        p = subprocess.Popen(list(map(str, cmd)), stdout=subprocess.DEVNULL, stderr=log)
+        peak = 0
+        while p.poll() is None:
+            peak = max(peak, _tree_pss_kb(p.pid))
+            time.sleep(0.1)
+        wall = time.perf_counter() - t
+        log.seek(0)
+        err = log.read().decode(errors="replace")
+    if p.returncode:
+        raise SystemExit(f"{cmd[0]} failed: {err[-2000:]}")
+    return wall, peak / 1024
 
 
 def score(sparse):
@@ -52,17 +83,45 @@ def score(sparse):
     return rec.num_points3D(), errs.mean(), np.median(errs), int((errs > 4).sum())
 
 
+def resized(model, images, width, out):
+    """A copy of the scene with its images and cameras resized to `width`
+    pixels wide (a proxy for small video frames): (model, images)."""
+    import cv2
+    rec = pycolmap.Reconstruction(str(model))
+    (out / "images").mkdir(parents=True)
+    (out / "sparse").mkdir()
+    for cam in rec.cameras.values():
+        s = width / cam.width
+        h = int(round(cam.height * s))
+        p = np.array(cam.params, float)
+        for idxs in (cam.focal_length_idxs(), cam.principal_point_idxs()):
+            for k, f in zip(idxs, (s, h / cam.height)):
+                p[k] *= f
+        cam.width, cam.height, cam.params = width, h, p
+    for im in rec.images.values():
+        cam = rec.cameras[im.camera_id]
+        img = cv2.imread(str(Path(images) / im.name))
+        (out / "images" / im.name).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(out / "images" / im.name), cv2.resize(img, (cam.width, cam.height),
+                    interpolation=cv2.INTER_AREA), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    for pid in list(rec.point3D_ids()):
+        rec.delete_point3D(pid)
+    rec.write_binary(str(out / "sparse"))
+    return out / "sparse", out / "images"
+
+
 def scenes(tmp):
+    """(name, model, images, video) of each real scene present."""
     out = []
     if (REAL / "phone_beer_video_colmap").is_dir():
         d = REAL / "phone_beer_video_colmap"
-        out.append(("phone video (71 frames 720x1280)", d / "sparse" / "0", d / "images"))
+        out.append(("phone video (71 frames 720x1280)", d / "sparse" / "0", d / "images", True))
     if (REAL / "lund_door_colmap").is_dir():
         d = REAL / "lund_door_colmap"
-        out.append(("Lund door (12 images)", d / "colmap_ground_truth", d / "images"))
+        out.append(("Lund door (12 images)", d / "colmap_ground_truth", d / "images", False))
     if (REAL / "strecha_fountain-P11").is_dir():
         model = datasets.strecha_model(REAL / "strecha_fountain-P11", Path(tmp) / "fountain_model")
-        out.append(("Fountain-P11 (11 images 3072x2048)", model, REAL / "strecha_fountain-P11" / "images"))
+        out.append(("Fountain-P11 (11 images 3072x2048)", model, REAL / "strecha_fountain-P11" / "images", False))
     return out
 
 
@@ -70,6 +129,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--no-peer", action="store_true")
     ap.add_argument("--scene", action="append", help="only scenes whose name starts with this")
+    ap.add_argument("--width", type=int, help="each scene resized to this width first (small frames); "
+                    "the video's peer then matches sequentially, 20 frames ahead")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         todo = [s for s in scenes(tmp) if not a.scene or any(s[0].startswith(n) for n in a.scene)]
@@ -79,18 +140,24 @@ def main():
         peer = PEER.is_file() and not a.no_peer
         print("| scene | run | points | mean / median px | obs > 4 px | wall s | peak MB |")
         print("|---|---|---|---|---|---|---|")
-        for name, model, images in todo:
+        for name, model, images, video in todo:
+            extra = []
+            if a.width:
+                model, images = resized(model, images, a.width, Path(tmp) / "small")
+                name = f"{name.split(' (')[0]} at width {a.width}"
+                extra = ["--pairing", "sequential", "--overlap", "20"] if video else []
             runs = [("angtri", [ROOT / ".venv" / "bin" / "angtri", "triangulate", model, "--images", images,
                                 "-o", Path(tmp) / "a", "-q"], Path(tmp) / "a" / "sparse")]
             if peer:
                 runs.append(("COLMAP", [sys.executable, PEER, model, images, Path(tmp) / "p",
-                                        "--ignore-two-view-tracks", "0"], Path(tmp) / "p" / "triangulated"))
+                                        "--ignore-two-view-tracks", "0", *extra], Path(tmp) / "p" / "triangulated"))
             for who, cmd, sparse in runs:
                 wall, mb = timed(cmd)
                 n, mean, med, over = score(sparse)
                 print(f"| {name} | {who} | {n:,} | {mean:.3f} / {med:.3f} | {over} | {wall:.1f} | {mb:,.0f} |",
                       flush=True)
                 subprocess.run(["rm", "-rf", str(sparse.parent)])
+            subprocess.run(["rm", "-rf", str(Path(tmp) / "small")])
 
 
 if __name__ == "__main__":

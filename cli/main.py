@@ -11,6 +11,7 @@ on stderr and leaves no output behind.
 """
 import argparse
 import math
+import os
 import signal
 import sys
 import warnings
@@ -113,9 +114,10 @@ def _matcher_options(p):
                    "(angtri 0.1)")
     p.add_argument("--max-features", type=_positive_int, default=None, metavar="N",
                    help="keypoints per image, strongest first (default: 32768 for SIFT, 8192 "
-                   "otherwise; triangulate's SIFT: by image size, 3,760 at 480x270 up to 32768 from "
-                   "1600x1200, enough for each keypoint's epipolar band to hold ~128 others). SIFT runs on the image enlarged to a longer side of 1600 px, by at "
-                   "most x2 (finer, more repeatable keypoints on small images)")
+                   "otherwise; triangulate's SIFT: by image size, 7,530 at 480x270 up to 32768 from "
+                   "1600x1200, enough for each keypoint's epipolar band to hold ~128 others). SIFT "
+                   "runs on the image enlarged to a longer side of 1600 px, by at most x2 (pair) or "
+                   "x1.41 (triangulate): finer, more repeatable keypoints on small images")
     p.add_argument("--epipolar-px", type=_positive_float, default=2.0, metavar="PX",
                    help="matching tolerance: how far (in pixels at the image centre) a ray may "
                    "be moved to meet the other's epipolar plane (default: 2)")
@@ -181,6 +183,9 @@ def build_parser():
                    "to 20 others whose view cones overlap its own most")
     m.add_argument("--cache", metavar="DIR", help="keep features.h5 and matches.h5 (hloc's layout) "
                    "here; a run with the same folder and settings reuses them")
+    m.add_argument("--workers", type=_positive_int, default=_cores(), metavar="N",
+                   help=f"processes for matching and checking the pairs, threads for the features "
+                   f"(default: the cores this process may use, {_cores()})")
     _output_options(m)
     _method_options(m, "an observation", " of a pair")
     m.add_argument("--min-track-length", type=_positive_int, default=2, metavar="N",
@@ -237,9 +242,17 @@ def _pair(a, run):
                                 f"wrote {a.output}/points.ply, report.json, report.html ({res.frame} frame)"]
 
 
+def _cores():
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:   # not on Linux
+        return os.cpu_count() or 1
+
+
 def _triangulate(a, run):
     from ..commands import triangulate
     res = triangulate.main(model=a.model, images=a.images, output=a.output, pairs=a.pairs, cache=a.cache,
+                           workers=a.workers,
                            overwrite=a.overwrite, min_track_length=a.min_track_length, **_angles(a),
                            **_tracks(a), **_matching(a), **run)
     extra = ", sparse_pc.ply, transforms.json" if res.options.get("poses") == "nerfstudio" else ""

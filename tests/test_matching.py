@@ -66,6 +66,36 @@ def test_epipolar_match_is_the_brute_force_mutual_nearest():
     assert (n_cand >= cand.sum(1)).all() and n_cand.sum() <= 1.05 * cand.sum()
 
 
+def test_epipolar_match_does_not_depend_on_the_threads(monkeypatch):
+    """One pass gives both images' best two candidates; split over the
+    threads (chunks of queries, merged in order) it gives exactly what one
+    chunk gives, on one thread or two."""
+    import numba
+    from angtri import matching
+    rng = np.random.default_rng(9)
+    n, tol = 3000, math.radians(1.0)
+    R, t = synthetic.rotation([0.05, 0.1, 0.0]), np.array([0.8, 0.1, 0.2])
+    f0 = synthetic.random_directions(n, rng)
+    f0[:, 2] = np.abs(f0[:, 2])
+    x1 = (f0 * rng.uniform(1, 5, (n, 1))) @ R.T + t
+    f1 = synthetic.perturb(x1 / np.linalg.norm(x1, axis=1, keepdims=True), 0.5 * tol, rng)
+    d0 = rng.integers(0, 256, (n, 128)).astype(np.uint8)
+    d1 = np.clip(d0.astype(int) + rng.integers(-60, 60, (n, 128)), 0, 255).astype(np.uint8)
+    threads = numba.get_num_threads()
+    outs = []
+    try:
+        for chunked_from, nt in ((10 * n, 1), (1, 1), (1, min(2, numba.config.NUMBA_NUM_THREADS))):
+            monkeypatch.setattr(matching, "CHUNKED_FROM", chunked_from)
+            numba.set_num_threads(nt)
+            outs.append(epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.9, with_ratio=True))
+    finally:
+        numba.set_num_threads(threads)
+    assert len(outs[0][0]) > 500
+    for other in outs[1:]:
+        for a, b in zip(outs[0], other):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_keypoint_budget_grows_with_the_square_root_of_the_area():
     from angtri.matching import CANDIDATES_PER_KEYPOINT, keypoint_budget
     small, big = keypoint_budget(480, 270), keypoint_budget(960, 540)

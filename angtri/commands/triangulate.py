@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import export, images as _images, matching, multiview, report
+from .. import _pool, export, images as _images, matching, multiview, report
 from ..cameras import track_rays
 from ..control import Stage, checkpoint
 from ..io import colmap, h5, nerfstudio
@@ -76,7 +76,7 @@ class Triangulated:
 def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_error=math.radians(2.0),
             min_parallax=math.radians(1.5), min_track_length=2, max_pairs=10, refine="angular",
             max_reproj_error=4.0, features="sift", max_features=None, epipolar_px=2.0, ratio=None,
-            matcher="verified", progress=None, cancelled=None) -> Triangulated:
+            matcher="verified", workers=1, progress=None, cancelled=None) -> Triangulated:
     """Match and triangulate the posed images of `scene` (its points are
     ignored): `images` a folder holding them by name, or one path per image
     row.
@@ -84,8 +84,15 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
     pairs: None (chosen from the poses: `multiview.select_pairs`), or
     (name0, name1) pairs; cache: a folder for features.h5 and matches.h5
     (hloc's layout): a run with the same folder and settings reuses what is
-    there (default: a temporary folder). Angles in radians; the other
-    options as `retriangulate.compute` and `matching.match` take them."""
+    there (default: a temporary folder, the matches in memory). workers:
+    processes for the pair stages (matching, the deferred dense check) and
+    threads for the features, these in a process of their own
+    (`multiview.extract`, `_pool.Workers`); 1: all here, features on two
+    threads. With more than one, a script that calls this needs the
+    `if __name__ == "__main__":` guard that Python's multiprocessing asks
+    for (the workers are spawned and import the main module). Angles in
+    radians; the other options as `retriangulate.compute` and
+    `matching.match` take them."""
     refine = refine_mode(refine)
     if scene.num_images < 2:
         raise ModelError(f"{scene.num_images} posed image(s); triangulation needs at least two")
@@ -115,30 +122,33 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
         pair_rows = sorted({(min(pos[a], pos[b]), max(pos[a], pos[b])) for a, b in pairs if a != b})
         how = f"{len(pair_rows)} pairs given"
     own_features, own_matches = matching.cache_settings()
-    settings = dict(features=features, max_features=max_features, **own_features)
+    settings = dict(features=features, max_features=max_features, upsample_max=multiview.UPSAMPLE_MAX,
+                    **own_features)
     match_settings = dict(settings, method=method, max_error=max_error, min_parallax=min_parallax,
                           epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, **own_matches)
     with _stores(cache, settings, match_settings) as (fs, ms):
         image_cache = multiview.ImageCache(scene, paths, fs)
         t0 = time.perf_counter()
         n_kp = multiview.extract(scene, image_cache, fs, features=features, max_features=max_features,
-                                 progress=progress, cancelled=cancelled)
+                                 progress=progress, cancelled=cancelled, workers=workers)
         timing["features"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        found, _ = multiview.match_pairs(
-            scene, pair_rows, image_cache, ms, method=method, max_error=max_error, min_parallax=min_parallax,
-            epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, progress=progress, cancelled=cancelled)
-        timing["match"] = time.perf_counter() - t0
-        checkpoint(cancelled)
-        # a match joins tracks where a third image's keypoint confirms it, or
-        # where it passes every stage of the matcher (the last ones needed
-        # only for what is not confirmed)
-        t0 = time.perf_counter()
-        a, b, cost, _ = multiview.flat_matches(n_kp, found)
-        third = multiview.third_view_confirmed(n_kp, a, b)
-        multiview.verify_pairs(scene, found, third, image_cache, ms, method=method, max_error=max_error,
-                               min_parallax=min_parallax, progress=progress, cancelled=cancelled)
-        timing["verify"] = time.perf_counter() - t0
+        fs.read_only()   # for the pair stages' worker processes
+        with _pool.Workers(image_cache, workers) as pool:
+            t0 = time.perf_counter()
+            found = multiview.match_pairs(
+                scene, pair_rows, pool, ms, method=method, max_error=max_error, min_parallax=min_parallax,
+                epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, progress=progress, cancelled=cancelled)
+            timing["match"] = time.perf_counter() - t0
+            checkpoint(cancelled)
+            # a match joins tracks where a third image's keypoint confirms it, or
+            # where it passes every stage of the matcher (the last ones needed
+            # only for what is not confirmed)
+            t0 = time.perf_counter()
+            a, b, cost, _ = multiview.flat_matches(n_kp, found)
+            third = multiview.third_view_confirmed(n_kp, a, b)
+            multiview.verify_pairs(scene, found, third, pool, ms, method=method, max_error=max_error,
+                                   min_parallax=min_parallax, progress=progress, cancelled=cancelled)
+            timing["verify"] = time.perf_counter() - t0
         stages = multiview.stage_counts(scene, pair_rows, ms)   # with the deferred checks' counts
         t0 = time.perf_counter()
         with_kp = scene.with_keypoints([fs.get(name).xy for name in scene.names])
@@ -174,7 +184,7 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
     options = dict(method=method, max_error=max_error, min_parallax=min_parallax,
                    min_track_length=min_track_length, max_pairs=max_pairs, refine=refine,
                    max_reproj_error=max_reproj_error, features=features, max_features=max_features,
-                   epipolar_px=epipolar_px, ratio=ratio, matcher=matcher,
+                   epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, workers=workers,
                    images=str(images) if isinstance(images, (str, os.PathLike)) else _folder_of(paths),
                    cache=None if cache is None else str(cache))
     return Triangulated(scene, built, out, tr, reproj, mean_ang[kept], tr.parallax[kept], pair_rows, how,
@@ -195,14 +205,15 @@ OUTLIER_RATIO = 3.0
 
 @contextmanager
 def _stores(cache, feature_settings, match_settings):
-    """(features.h5, matches.h5) stores in the folder `cache`, or in a
-    temporary one removed afterwards."""
+    """(features.h5, matches.h5) stores in the folder `cache`; without one,
+    features.h5 in a temporary folder removed afterwards and the matches in
+    memory (`io.h5.MatchMemory`: the tracks need them all at once anyway)."""
     tmp = tempfile.TemporaryDirectory(prefix="angtri-cache-") if cache is None else None
     folder = Path(tmp.name if tmp is not None else cache)
     try:
         folder.mkdir(parents=True, exist_ok=True)
         with h5.FeatureStore(folder / "features.h5", feature_settings) as fs, \
-                h5.MatchStore(folder / "matches.h5", match_settings) as ms:
+                (h5.MatchStore(folder / "matches.h5", match_settings) if tmp is None else h5.MatchMemory()) as ms:
             yield fs, ms
     finally:
         if tmp is not None:

@@ -46,6 +46,23 @@ class _Store:
         self.file = h5py.File(self.path, mode)
         self.file.attrs["settings"] = self.settings
 
+    @classmethod
+    def reader(cls, path):
+        """The store at `path` opened read-only (by a worker process, while
+        its writer holds it read-only too: `read_only`)."""
+        import h5py
+        self = cls.__new__(cls)
+        self.path, self.file = Path(path), h5py.File(path, "r")
+        self.settings = self.file.attrs.get("settings")
+        return self
+
+    def read_only(self):
+        """Reopen read-only, so that other processes may read the file
+        (HDF5 locks a file open for writing against them)."""
+        import h5py
+        self.file.close()
+        self.file = h5py.File(self.path, "r")
+
     def close(self):
         self.file.close()
 
@@ -56,7 +73,8 @@ class _Store:
         self.close()
 
     def flush(self):
-        self.file.flush()
+        if self.file.mode != "r":
+            self.file.flush()
 
 
 class FeatureStore(_Store):
@@ -126,6 +144,10 @@ class MatchStore(_Store):
         return (i0, m[i0].astype(np.int64), -g["matching_scores0"][()][i0], g["verified0"][()][i0],
                 json.loads(g.attrs["stages"]))
 
+    def stages(self, pair):
+        """{stage: matches left after it} of a pair."""
+        return json.loads(self.file[pair_key(*pair)].attrs["stages"])
+
     def pending(self, pair):
         """(K,) bool per match of `get`: still to go through the matcher's
         deferred stages (`matching.verify_dense`)."""
@@ -142,3 +164,53 @@ class MatchStore(_Store):
         g["verified0"][...] = v
         g["pending0"][...] = False
         g.attrs["stages"] = json.dumps({**json.loads(g.attrs["stages"]), **stages})
+
+
+class MatchMemory:
+    """MatchStore's interface over a dict, for a run whose matches are not
+    kept (no cache folder): the same answers without the file (writing
+    one group of four datasets per pair took 3 ms a pair)."""
+
+    def __init__(self):
+        self.pairs = {}
+
+    def __contains__(self, pair):
+        return tuple(pair) in self.pairs
+
+    def put(self, pair, n0, i0, i1, error, verified=None, stages=None, pending=None):
+        i0 = np.asarray(i0, np.int64)
+        order = np.argsort(i0, kind="stable")   # as matches0 gives them back: by keypoint of image 0
+        k = len(i0)
+        self.pairs[tuple(pair)] = [i0[order], np.asarray(i1, np.int64)[order],
+                                   np.asarray(error, np.float64)[order],
+                                   (np.ones(k, bool) if verified is None else np.asarray(verified, bool))[order],
+                                   dict(stages or {}),
+                                   (np.zeros(k, bool) if pending is None else np.asarray(pending, bool))[order]]
+
+    def get(self, pair):
+        i0, i1, err, ver, st, _ = self.pairs[tuple(pair)]
+        return i0, i1, err, ver, dict(st)
+
+    def stages(self, pair):
+        return dict(self.pairs[tuple(pair)][4])
+
+    def pending(self, pair):
+        return self.pairs[tuple(pair)][5]
+
+    def set_verified(self, pair, verified, stages):
+        entry = self.pairs[tuple(pair)]
+        entry[3] = np.asarray(verified, bool)
+        entry[5] = np.zeros(len(entry[0]), bool)
+        entry[4] = {**entry[4], **stages}
+
+    def flush(self):
+        pass
+
+    def close(self):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

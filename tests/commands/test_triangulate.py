@@ -188,6 +188,27 @@ def test_python_api_matches_the_command(tmp_path):
     np.testing.assert_array_equal(X, res.scene.xyz)
 
 
+def test_worker_processes_give_the_same_model(monkeypatch):
+    """The features in a worker process of their own and the pair stages on
+    two (forced for a small scene), against all in this process: the same
+    points, bit for bit, and the same counts."""
+    import angtri
+    from angtri import _pool, multiview
+    from angtri.commands import triangulate
+    fx = FIXTURES / "multiview_fisheye"
+    scene = angtri.read_model(fx / "model", points=False)
+    here = triangulate.compute(scene, fx / "images", workers=1)
+    monkeypatch.setattr(_pool, "MIN_ITEMS", 1)
+    monkeypatch.setattr(multiview, "FEATURE_PROCESSES_FROM", 1)
+    pools, start = [], _pool.Workers._start
+    monkeypatch.setattr(_pool.Workers, "_start", lambda self: (pools.append(self.n), start(self)))
+    there = triangulate.compute(scene, fx / "images", workers=2)
+    assert here.scene.num_points >= 5000
+    np.testing.assert_array_equal(here.scene.xyz, there.scene.xyz)
+    assert here.stages == there.stages and there.options["workers"] == 2
+    assert pools == [1, 2], pools   # features on one worker (its threads), pairs on two
+
+
 def test_cache_reused_gives_the_same_model(tmp_path):
     """--cache keeps features.h5 and matches.h5 (hloc's layout: pycolmap-free
     readers see keypoints in hloc's pixel convention); a second run with the
@@ -212,6 +233,8 @@ def test_cache_reused_gives_the_same_model(tmp_path):
             kp = f[im.name]["keypoints"][()]
             np.testing.assert_array_equal(kp + 0.5, np.array([p.xy for p in im.points2D]))
             assert f[im.name]["descriptors"].shape == (128, len(kp))
+            # 512x512 frames: SIFT's input enlarged by multiview.UPSAMPLE_MAX, not pair's x2
+            assert f[im.name].attrs["upsample"] == pytest.approx(2 ** 0.5)
     with h5py.File(cache / "matches.h5", "r") as f:
         m = f["view0.jpg"]["view1.jpg"]["matches0"][()]
         assert m.dtype == np.int32 and (m >= 0).sum() > 1000

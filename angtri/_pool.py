@@ -1,0 +1,143 @@
+"""Per-image and per-pair work on worker processes, for `multiview`'s stages.
+
+Matching a pair is a few numba kernels between many short numpy steps
+that hold the GIL, so threads do not scale it (two threads ran the phone
+video's 806 pairs in the time of one); processes do. Each worker is
+spawned, not forked (numba's and OpenCV's thread pools are not fork-safe),
+runs its numba kernels on one thread, opens features.h5 read-only and keeps
+its own small `ImageCache`. Feature detection runs on threads in a worker
+of its own, which ends with it: the memory OpenCV's SIFT took (glibc keeps
+a thread's heap for reuse, 450 MB after the phone video's 71 frames) goes
+with it, before the pair stages. Workers ignore SIGINT and SIGTERM from their
+start (`_children_ignore_signals`), so a Ctrl-C acts only through the
+parent, whose `cancelled()` stops the work between pairs; the workers then
+finish the chunk in hand and exit.
+"""
+import multiprocessing
+import signal
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
+
+from .control import Stage
+
+MIN_ITEMS = 100   # fewer pairs run in the calling process: a worker costs ~1 s to start, and for
+                  # so few the kernels (numba threads) already fill the cores (Lund door, Fountain-P11)
+WORKER_CACHE = 256 * 2**20  # bytes of each worker's ImageCache
+
+_context = None            # in a worker: (scene, ImageCache)
+
+
+def _start(scene, paths, features_path):
+    global _context
+    import cv2
+    import numba
+    for s in (signal.SIGINT, signal.SIGTERM):   # the parent stops us
+        signal.signal(s, signal.SIG_IGN)
+    from .io.h5 import FeatureStore
+    from .multiview import ImageCache
+    numba.set_num_threads(1)   # the workers are the parallelism
+    cv2.setNumThreads(1)
+    store = FeatureStore.reader(features_path) if features_path is not None else None
+    _context = (scene, ImageCache(scene, paths, store, WORKER_CACHE))
+
+
+@contextmanager
+def _children_ignore_signals():
+    """While the workers are spawned: SIGINT and SIGTERM blocked and ignored
+    in this process (from its main thread), restored afterwards. A spawned
+    Python inherits an ignored SIGINT and keeps it ignored (it installs its
+    KeyboardInterrupt handler only over the default), so the workers ignore
+    a Ctrl-C from their very start; the parent's handlers see it, and stop
+    them. A signal that arrives within these few milliseconds is lost."""
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    handlers = [signal.getsignal(s) for s in sigs]
+    try:
+        for s, h in zip(sigs, handlers):
+            if h is not None:   # None: set outside Python, not ours to change
+                signal.signal(s, signal.SIG_IGN)
+        yield
+    finally:
+        for s, h in zip(sigs, handlers):
+            if h is not None:
+                signal.signal(s, h)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+class Workers:
+    """Where `map` runs per-image or per-pair work: on `n` worker processes,
+    started at the first `map` of at least `min_items` (default MIN_ITEMS)
+    items and kept for the later ones (their caches stay warm), or, with
+    `here` (default: n < 2) or fewer items, in this process on `images` (an
+    ImageCache; with features=True the workers open its feature store too,
+    read-only by then: `FeatureStore.read_only`). A context manager:
+    leaving it stops the workers, and the memory they took goes back to the
+    system."""
+
+    def __init__(self, images, n, *, features=True, min_items=None, here=None):
+        self.images, self.n, self.pool = images, int(n), None
+        self.features, self.min_items = features, MIN_ITEMS if min_items is None else min_items
+        self.here = self.n < 2 if here is None else here
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
+            self.pool = None
+
+    def _start(self):
+        ctx = multiprocessing.get_context("spawn")
+        args = (self.images.scene, self.images.paths, str(self.images.store.path) if self.features else None)
+        with _children_ignore_signals():
+            self.pool = ProcessPoolExecutor(self.n, mp_context=ctx, initializer=_start, initargs=args)
+            futures = [self.pool.submit(_ready) for _ in range(self.n)]   # spawns them all
+        try:
+            for f in futures:
+                f.result()
+        except BrokenProcessPool:
+            self.close()
+            raise RuntimeError("the worker processes did not start (a script that asks for workers > 1 needs "
+                               "the `if __name__ == \"__main__\":` guard of Python's multiprocessing)") from None
+
+    def map(self, fn, items, stage: Stage, chunksize=4):
+        """fn(context, item) for each of `items`, yielded in order; context
+        is (scene, ImageCache): this process's `images`, or a worker's own
+        over the same scene, paths and features.h5. fn: a module-level
+        function (the workers import it by name). Each result steps `stage`
+        (progress and cancellation)."""
+        items = list(items)
+        if self.pool is None and (self.here or len(items) < self.min_items):
+            for item in items:
+                yield fn((self.images.scene, self.images), item)
+                stage.step()
+            return
+        if self.pool is None:
+            self._start()
+        futures = [self.pool.submit(_run_chunk, fn, items[k:k + chunksize])
+                   for k in range(0, len(items), chunksize)]
+        try:
+            for f in futures:
+                for out in f.result():
+                    yield out
+                    stage.step()
+        finally:
+            for f in futures:
+                f.cancel()
+
+
+def _ready():
+    return True
+
+
+def _run_chunk(fn, items):
+    return [fn(_context, item) for item in items]

@@ -1,0 +1,57 @@
+"""features.h5 and matches.h5 in hloc's layout, and MatchMemory, the
+in-memory store of a run without a cache folder: the same answers."""
+import h5py
+import numpy as np
+
+from angtri.io import h5
+
+
+def _matches(rng, n0=50, k=20):
+    i0 = rng.choice(n0, k, replace=False)        # not sorted: the matcher may give any order
+    return n0, i0, rng.integers(0, 40, k), rng.uniform(0, 0.01, k), rng.random(k) < 0.5, rng.random(k) < 0.3
+
+
+def test_match_memory_answers_as_the_file(tmp_path):
+    rng = np.random.default_rng(3)
+    file, memory = h5.MatchStore(tmp_path / "matches.h5", {"x": 1}), h5.MatchMemory()
+    pairs = {("a/x.jpg", "b.jpg"): _matches(rng), ("b.jpg", "c.jpg"): _matches(rng, 30, 0)}
+    for store in (file, memory):
+        for pair, (n0, i0, i1, err, ver, pend) in pairs.items():
+            store.put(pair, n0, i0, i1, err, ver, {"mutual": len(i0)}, pend)
+    for pair in pairs:
+        assert pair in file and pair in memory
+        got_f, got_m = file.get(pair), memory.get(pair)
+        for a, b in zip(got_f[:4], got_m[:4]):
+            np.testing.assert_array_equal(a, b)
+        assert got_f[4] == got_m[4] and file.stages(pair) == memory.stages(pair)
+        np.testing.assert_array_equal(file.pending(pair), memory.pending(pair))
+    pair = ("a/x.jpg", "b.jpg")
+    ver = np.asarray(file.get(pair)[3]).copy()
+    ver[::2] = True
+    for store in (file, memory):
+        store.set_verified(pair, ver, {"dense": 3})
+        assert not store.pending(pair).any() and store.stages(pair) == {"mutual": 20, "dense": 3}
+        np.testing.assert_array_equal(store.get(pair)[3], ver)
+    assert ("c.jpg", "b.jpg") not in memory
+    file.close()
+    with h5py.File(tmp_path / "matches.h5", "r") as f:   # hloc's layout, "/" in a name as "-"
+        m = f["a-x.jpg"]["b.jpg"]["matches0"][()]
+        assert m.dtype == np.int32 and (m >= 0).sum() == 20
+
+
+def test_feature_store_reader_sees_what_the_writer_wrote(tmp_path):
+    from angtri.matching import Features
+    rng = np.random.default_rng(4)
+    f = Features(rng.uniform(0, 100, (30, 2)), rng.integers(0, 256, (30, 128)).astype(np.uint8),
+                 rng.uniform(-3, 3, 30), rng.uniform(1, 5, 30), False, 2.0)
+    w = h5.FeatureStore(tmp_path / "features.h5", {"x": 1})
+    w.put("im.jpg", f, (640, 480))
+    w.read_only()                       # another process may open it now
+    r = h5.FeatureStore.reader(tmp_path / "features.h5")
+    for store in (w, r):
+        g = store.get("im.jpg")
+        np.testing.assert_array_equal(g.xy, f.xy)
+        np.testing.assert_array_equal(g.desc, f.desc)
+        assert g.upsample == 2.0 and "im.jpg" in store
+    r.close()
+    w.close()
