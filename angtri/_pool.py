@@ -127,7 +127,13 @@ class Workers:
                    for k in range(0, len(items), chunksize)]
         try:
             for f in futures:
-                for out in f.result():
+                try:
+                    outs = f.result()
+                except BrokenProcessPool:
+                    self.close()
+                    raise RuntimeError("a worker process ended abruptly (out of memory?); with one worker "
+                                       "(--workers 1) the work stays in this process") from None
+                for out in outs:
                     yield out
                     stage.step()
         finally:

@@ -36,6 +36,12 @@ def images(tmp_path_factory):
     store.close()
 
 
+def _dies(context, row):   # a worker killed mid-work (as by the OOM killer)
+    if row == 3:
+        os._exit(9)
+    return row
+
+
 def _handlers():
     return (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM),
             signal.pthread_sigmask(signal.SIG_BLOCK, []))
@@ -92,3 +98,10 @@ def test_script_without_the_main_guard_gets_one_clear_error(images, tmp_path):
     p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert p.returncode != 0
     assert 'if __name__ == "__main__":' in p.stderr.strip().splitlines()[-1]
+
+
+def test_a_worker_that_dies_is_one_clear_error(images):
+    rows = list(range(images.scene.num_images)) * 30
+    with pytest.raises(RuntimeError, match="worker process ended abruptly"):
+        with _pool.Workers(images, 2) as pool:
+            list(pool.map(_dies, rows, Stage(None, None, "probe", len(rows))))
