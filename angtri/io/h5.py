@@ -14,7 +14,8 @@ only its geometry), `pending0` (N0,) bool (its last stages are still to
 run), and attribute `stages` (JSON: matches left after each stage of the
 matcher).
 Each file records the settings it was made with (`settings`, JSON); a file
-made with other settings is not reused.
+made with other settings is not reused. `MatchMemory` answers as a
+MatchStore, in memory, for a run that keeps no cache folder.
 """
 import json
 from pathlib import Path
