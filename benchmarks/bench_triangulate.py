@@ -27,41 +27,35 @@ from angtri import datasets
 ROOT = Path(__file__).resolve().parents[1]
 REAL = Path(os.environ.get("ANGTRI_REALDATA", ROOT.parent / "shared" / "realdata"))
 PEER = Path(os.environ.get("ANGTRI_TOOLS", ROOT.parent / "shared" / "tools")) / "peer_point_triangulator.py"
+
+
 def _tree_pss_kb(pid):
     """Proportional set size (kB) of process `pid` and all its descendants
     (angtri's worker processes): shared pages counted once in all."""
-    parent = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                pass
-    tree, grew = {pid}, True
-    while grew:
-        new = {p for p, pp in parent.items() if pp in tree} - tree
-        grew, tree = bool(new), tree | new
-    total = 0
-    for p in tree:
+    todo, total = [pid], 0
+    while todo:
+        p = todo.pop()
         try:
+            for t in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (t / "children").read_text().split()]
             for line in Path(f"/proc/{p}/smaps_rollup").read_text().splitlines():
                 if line.startswith("Pss:"):
                     total += int(line.split()[1])
-        except OSError:
+        except OSError:   # gone meanwhile
             pass
     return total
 
 
 def timed(cmd):
     """(wall s, peak MB) of the command, the peak of its process tree's
-    proportional set size sampled every 0.1 s; or SystemExit with its stderr."""
+    proportional set size sampled every 0.25 s; or SystemExit with its stderr."""
     with tempfile.TemporaryFile() as log:
         t = time.perf_counter()
         p = subprocess.Popen(list(map(str, cmd)), stdout=subprocess.DEVNULL, stderr=log)
         peak = 0
         while p.poll() is None:
             peak = max(peak, _tree_pss_kb(p.pid))
-            time.sleep(0.1)
+            time.sleep(0.25)
         wall = time.perf_counter() - t
         log.seek(0)
         err = log.read().decode(errors="replace")
