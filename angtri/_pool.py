@@ -109,17 +109,18 @@ class Workers:
             raise RuntimeError("the worker processes did not start (a script that asks for workers > 1 needs "
                                "the `if __name__ == \"__main__\":` guard of Python's multiprocessing)") from None
 
-    def map(self, fn, items, stage: Stage, chunksize=4):
+    def map(self, fn, items, stage: Stage = None, chunksize=4):
         """fn(context, item) for each of `items`, yielded in order; context
         is (scene, ImageCache): this process's `images`, or a worker's own
         over the same scene, paths and features.h5. fn: a module-level
         function (the workers import it by name). Each result steps `stage`
-        (progress and cancellation)."""
+        (progress and cancellation), where there is one."""
         items = list(items)
         if self.pool is None and (self.here or len(items) < self.min_items):
             for item in items:
                 yield fn((self.images.scene, self.images), item)
-                stage.step()
+                if stage is not None:
+                    stage.step()
             return
         if self.pool is None:
             self._start()
@@ -135,7 +136,8 @@ class Workers:
                                        "(--workers 1) the work stays in this process") from None
                 for out in outs:
                     yield out
-                    stage.step()
+                    if stage is not None:
+                        stage.step()
         finally:
             for f in futures:
                 f.cancel()

@@ -15,7 +15,7 @@ from numba import njit, prange
 
 from . import matching
 from .cameras import cam_rays, project
-from .control import Stage, checkpoint
+from .control import Stage
 from .io.colmap import ModelError
 
 ALL_PAIRS_UP_TO = 20      # images: every pair is matched up to this many
@@ -393,22 +393,12 @@ def extract(scene, images: ImageCache, store, *, features="sift", max_features=N
     chunks = [todo[k:k + 8 * threads] for k in range(0, len(todo), 8 * threads)]
     away = workers > 1 and len(todo) >= FEATURE_PROCESSES_FROM
     with _pool.Workers(images, 1, features=False, min_items=1, here=not away) as pool:
-        for rows, outs in zip(chunks, pool.map(fn, chunks, _Steps(stage), chunksize=1)):
+        for rows, outs in zip(chunks, pool.map(fn, chunks, None, chunksize=1)):   # steps per image, here
             for row, (f, size) in zip(rows, outs):
                 store.put(scene.names[row], f, size)
                 stage.step()
     store.flush()
     return [store.count(name) for name in scene.names]
-
-
-class _Steps:
-    """A stage whose steps are counted elsewhere: only cancellation."""
-
-    def __init__(self, stage):
-        self.stage = stage
-
-    def step(self, n=1):
-        checkpoint(self.stage.cancelled)
 
 
 def _match_pair(context, pair, *, method, max_error, min_parallax, epipolar_px, ratio, matcher, candidates):
@@ -443,15 +433,11 @@ def match_pairs(scene, pairs, workers, store, *, method, max_error, min_parallax
     todo = [p for p in pairs if (scene.names[p[0]], scene.names[p[1]]) not in store]
     stage = Stage(progress, cancelled, "matching", len(pairs))
     stage.done = len(pairs) - len(todo)
-    new = {}
     for pair, out in zip(todo, workers.map(fn, todo, stage)):
         store.put((scene.names[pair[0]], scene.names[pair[1]]), *out)
-        if len(out[1]):
-            order = np.argsort(out[1], kind="stable")   # by keypoint of image 0, as the store gives them back
-            new[pair] = out[1][order], out[2][order], out[3][order], out[4][order]
     found = []
-    for a, b in pairs:
-        i0, i1, err, verified = new[(a, b)] if (a, b) in new else store.get((scene.names[a], scene.names[b]))[:4]
+    for a, b in pairs:   # as the store holds them (by keypoint of image 0), one copy
+        i0, i1, err, verified = store.get((scene.names[a], scene.names[b]))[:4]
         if len(i0):
             found.append((a, i0, b, i1, err, verified))
     store.flush()
