@@ -15,6 +15,7 @@ finish the chunk in hand and exit.
 """
 import multiprocessing
 import signal
+from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
@@ -23,7 +24,8 @@ from .control import Stage
 
 MIN_ITEMS = 100   # fewer pairs run in the calling process: a worker costs ~1 s to start, and for
                   # so few the kernels (numba threads) already fill the cores (Lund door, Fountain-P11)
-WORKER_CACHE = 256 * 2**20  # bytes of each worker's ImageCache
+WORKER_CACHE = 256 * 2**20  # bytes of each worker's ImageCache, and its images (rows): those of the pairs
+WORKER_ROWS = 48            # in flight (an image and its partners: 21 in a video) and their neighbours'
 
 _context = None            # in a worker: (scene, ImageCache)
 
@@ -39,7 +41,7 @@ def _start(scene, paths, features_path):
     numba.set_num_threads(1)   # the workers are the parallelism
     cv2.setNumThreads(1)
     store = FeatureStore.reader(features_path) if features_path is not None else None
-    _context = (scene, ImageCache(scene, paths, store, WORKER_CACHE))
+    _context = (scene, ImageCache(scene, paths, store, WORKER_CACHE, WORKER_ROWS))
 
 
 @contextmanager
@@ -124,10 +126,11 @@ class Workers:
             return
         if self.pool is None:
             self._start()
-        futures = [self.pool.submit(_run_chunk, fn, items[k:k + chunksize])
-                   for k in range(0, len(items), chunksize)]
+        futures = deque(self.pool.submit(_run_chunk, fn, items[k:k + chunksize])
+                        for k in range(0, len(items), chunksize))
         try:
-            for f in futures:
+            while futures:
+                f = futures.popleft()   # a future holds its result: each let go once taken
                 try:
                     outs = f.result()
                 except BrokenProcessPool:

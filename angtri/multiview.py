@@ -40,15 +40,13 @@ def view_overlap(cams, poses, grid=(16, 12), depths=(1, 2, 4, 8, 16, 32, 64)):
                            (np.arange(grid[1]) + 0.5) / grid[1] * cam.height)
         d = cam_rays(cam, np.column_stack([u.ravel(), v.ravel()])) @ R   # world directions
         samples.append((c + scale * np.asarray(depths, float)[:, None, None] * d).reshape(-1, 3))
+    samples = np.concatenate(samples)
     seen = np.zeros((n, n))
-    for j, (cam, (R, t)) in enumerate(zip(cams, poses)):
-        for i in range(n):
-            if i != j:
-                uv = project(cam, samples[i] @ R.T + t)
-                ok = np.isfinite(uv).all(1)
-                ok[ok] &= (uv[ok, 0] >= 0) & (uv[ok, 0] <= cam.width) & (uv[ok, 1] >= 0) & \
-                    (uv[ok, 1] <= cam.height)
-                seen[i, j] = ok.mean()
+    for j, (cam, (R, t)) in enumerate(zip(cams, poses)):   # every camera's samples at once
+        u, v = project(cam, samples @ R.T + t).T   # NaN (not in view) fails every test below
+        ok = (u >= 0) & (u <= cam.width) & (v >= 0) & (v <= cam.height)
+        seen[:, j] = ok.reshape(n, -1).mean(1)
+        seen[j, j] = 0.0
     return (seen + seen.T) / 2
 
 
@@ -188,13 +186,35 @@ def third_view_confirmed(n_keypoints, a, b):
     to both of its keypoints (the three form a triangle of matches, each
     pair within its own epipolar band, so one 3D point explains all three)."""
     N = int(np.sum(n_keypoints))
-    u, v = np.concatenate([a, b]), np.concatenate([b, a])   # both directions
-    order = np.lexsort((v, u))
-    u, v = u[order], v[order]
-    ptr = np.searchsorted(u, np.arange(N + 1))
+    if N >= 2**31:
+        raise ValueError(f"{N} keypoints: more than int32 ids hold")
+    ptr, nb = _adjacency(N, a, b)
     out = np.zeros(len(a), np.bool_)
-    _triangles(a, b, ptr, v, out)
+    _triangles(a, b, ptr, nb, out)
     return out
+
+
+@njit(cache=True)
+def _adjacency(N, a, b):
+    """CSR neighbour lists (ptr (N+1,), nb (2E,) int32, each list sorted) of
+    the undirected edges (a[e], b[e]) over N nodes: a counting sort, 4
+    bytes an entry (a sort of both directions' int64 pairs took 40)."""
+    ptr = np.zeros(N + 1, np.int64)
+    for e in range(len(a)):
+        ptr[a[e] + 1] += 1
+        ptr[b[e] + 1] += 1
+    for x in range(N):
+        ptr[x + 1] += ptr[x]
+    fill = ptr[:-1].copy()
+    nb = np.empty(ptr[N], np.int32)
+    for e in range(len(a)):
+        nb[fill[a[e]]] = b[e]
+        fill[a[e]] += 1
+        nb[fill[b[e]]] = a[e]
+        fill[b[e]] += 1
+    for x in range(N):
+        nb[ptr[x]:ptr[x + 1]].sort()
+    return ptr, nb
 
 
 def extend_tracks(scene, X, tracks, pairs, features, used, radius_px, cancelled=None):
@@ -208,7 +228,7 @@ def extend_tracks(scene, X, tracks, pairs, features, used, radius_px, cancelled=
     tracks given). features: an `io.h5.FeatureStore`. Returns (track (E,),
     image row (E,), keypoint (E,)), at most one per track and image."""
     from scipy.spatial import cKDTree
-    from .cameras import project, to_cam
+    from .cameras import group, project, to_cam
     from .control import checkpoint
     I = scene.num_images
     partners = [set() for _ in range(I)]
@@ -221,30 +241,33 @@ def extend_tracks(scene, X, tracks, pairs, features, used, radius_px, cancelled=
     rows = np.flatnonzero(sel[scene.track_of])
     t_of, im_of, kp_of = scene.track_of[rows], scene.track_image[rows], scene.track_kp[rows]
     # each track's mean descriptor, and how far its own observations lie from it
+    # (two passes over the images: their descriptors as float32 would take
+    # 512 bytes an observation, 630 MB for a 302-frame video's 1.2 million)
     mean = np.zeros((scene.num_points, 128), np.float32)
-    descs = {}
-    for j in range(I):
-        r = np.flatnonzero(im_of == j)
-        if len(r):
-            d = features.get(scene.names[j]).desc[kp_of[r]].astype(np.float32)
-            descs[j] = (r, d)
-            np.add.at(mean, t_of[r], d)
+    by_image = group(im_of)
+    for j, r in by_image:   # (a track is seen once in an image: t_of[r] holds no repeats)
+        mean[t_of[r]] += features.get(scene.names[j]).desc[kp_of[r]]
     mean /= np.maximum(np.bincount(t_of, minlength=scene.num_points), 1)[:, None]
     spread = np.empty(len(rows), np.float32)
-    for j, (r, d) in descs.items():
-        spread[r] = np.linalg.norm(d - mean[t_of[r]], axis=1)
+    for j, r in by_image:
+        spread[r] = np.linalg.norm(features.get(scene.names[j]).desc[kp_of[r]].astype(np.float32) - mean[t_of[r]],
+                                   axis=1)
     if not len(spread):
         return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.int64)
     tau = float(np.percentile(spread, 95))
     out_t, out_i, out_k = [], [], []
     off = scene.kp_ptr
+    in_image = {j: t_of[r] for j, r in by_image}   # the tracks seen in each image
+    near = np.zeros(scene.num_points, bool)
     for j in range(I):
         checkpoint(cancelled)
-        near = np.zeros(I, bool)
-        near[list(partners[j])] = True
-        cand = np.unique(t_of[near[im_of]])
-        has = np.unique(t_of[im_of == j])
-        cand = np.setdiff1d(cand, has, assume_unique=True)
+        near[:] = False   # the tracks seen in a partner of j, not in j
+        for p in partners[j]:
+            if p in in_image:
+                near[in_image[p]] = True
+        if j in in_image:
+            near[in_image[j]] = False
+        cand = np.flatnonzero(near)
         if not len(cand) or scene.kp_ptr[j + 1] == scene.kp_ptr[j]:
             continue
         cam = scene.camera(j)
@@ -302,14 +325,16 @@ def _roots(parent):
 
 class ImageCache:
     """What matching an image's pairs needs, per image row, made on demand
-    and kept, the most recently used first, up to `budget` bytes: its gray
-    pixels for the dense check (`matching.dense_image`), and with a feature
-    store its features and their rays. Safe to use from several threads."""
+    and kept, the most recently used first, up to `budget` bytes and (if
+    given) the items of `rows` rows: its gray pixels for the dense check
+    (`matching.dense_image`), and with a feature store its features and
+    their rays. Safe to use from several threads."""
 
-    def __init__(self, scene, paths, features=None, budget=512 * 2**20):
+    def __init__(self, scene, paths, features=None, budget=512 * 2**20, rows=None):
         import threading
-        self.scene, self.paths, self.store, self.budget = scene, paths, features, budget
+        self.scene, self.paths, self.store, self.budget, self.max_rows = scene, paths, features, budget, rows
         self.items, self.lock, self.bytes = OrderedDict(), threading.RLock(), 0   # rays() takes features() inside
+        self.rows = {}   # row: its items held
 
     def bgr(self, row):
         from .images import load
@@ -325,8 +350,14 @@ class ImageCache:
                 if isinstance(value, matching.Features) else value.nbytes
             self.items[key] = (value, size)
             self.bytes += size
-            while self.bytes > self.budget and len(self.items) > 1:
-                self.bytes -= self.items.popitem(last=False)[1][1]
+            self.rows[key[1]] = self.rows.get(key[1], 0) + 1
+            while len(self.items) > 1 and (self.bytes > self.budget or
+                                           (self.max_rows is not None and len(self.rows) > self.max_rows)):
+                (_, row, *_), (_, size) = self.items.popitem(last=False)
+                self.bytes -= size
+                self.rows[row] -= 1
+                if not self.rows[row]:
+                    del self.rows[row]
             return value
 
     def dense(self, row, upsample):

@@ -105,3 +105,25 @@ def test_a_worker_that_dies_is_one_clear_error(images):
     with pytest.raises(RuntimeError, match="worker process ended abruptly"):
         with _pool.Workers(images, 2) as pool:
             list(pool.map(_dies, rows, Stage(None, None, "probe", len(rows))))
+
+
+def _array(context, row):
+    import numpy as np
+    return np.full(1000, row)
+
+
+def test_results_are_let_go_once_taken(images):
+    # all of a stage's results held until its end took the parent 270 MB
+    # over a 302-frame video's features
+    import gc
+    import weakref
+    with _pool.Workers(images, 2, min_items=1) as pool:
+        results = pool.map(_array, range(12), chunksize=1)
+        first = next(results)
+        gone = weakref.ref(first)
+        assert first[0] == 0
+        del first
+        assert [int(next(results)[0]) for _ in range(3)] == [1, 2, 3]
+        gc.collect()
+        assert gone() is None
+        assert [int(a[0]) for a in results] == list(range(4, 12))

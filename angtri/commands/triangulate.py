@@ -144,8 +144,9 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
             # where it passes every stage of the matcher (the last ones needed
             # only for what is not confirmed)
             t0 = time.perf_counter()
-            a, b, cost, _ = multiview.flat_matches(n_kp, found)
+            a, b, _, _ = multiview.flat_matches(n_kp, found)
             third = multiview.third_view_confirmed(n_kp, a, b)
+            del a, b   # made again below: 25 bytes a match not held through the verification
             multiview.verify_pairs(scene, found, third, pool, ms, method=method, max_error=max_error,
                                    min_parallax=min_parallax, progress=progress, cancelled=cancelled)
             timing["verify"] = time.perf_counter() - t0
@@ -153,15 +154,21 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
         t0 = time.perf_counter()
         with_kp = scene.with_keypoints([fs.get(name).xy for name in scene.names])
         # the verified flags as verify_pairs left them (the matches are as they were)
-        ver = np.concatenate([np.asarray(m[5], bool) for m in found]) if found else np.empty(0, bool)
+        a, b, cost, ver = multiview.flat_matches(n_kp, found)
         ok = ver | third
         stages["third_view_confirmed"] = int(third.sum())
+        joins = (a[ok], b[ok], cost[ok], ver[ok])
+        del found, a, b, cost, ver, ok, third   # the pairs' matches, not needed from here on
+        ms.close()
         timing["tracks"] = time.perf_counter() - t0
-        built, tr, refused = _points_in_rounds(
-            with_kp, n_kp, (a[ok], b[ok], cost[ok], ver[ok]), pair_rows, fs, progress, cancelled, timing,
-            method=method, max_error=max_error, min_parallax=min_parallax, max_pairs=max_pairs, refine=refine,
-            max_reproj_error=max_reproj_error, min_track_length=min_track_length, radius_px=epipolar_px,
-            outlier_ratio=OUTLIER_RATIO if max_reproj_error is not None else None)
+        track_options = dict(method=method, max_error=max_error, min_parallax=min_parallax, max_pairs=max_pairs,
+                             refine=refine, max_reproj_error=max_reproj_error, min_track_length=min_track_length,
+                             outlier_ratio=OUTLIER_RATIO if max_reproj_error is not None else None)
+        rounds = _points_in_rounds(with_kp, n_kp, joins, progress, cancelled, timing, **track_options)
+        del joins   # 25 bytes a match, 165 MB for a 302-frame video's
+        built, tr = _extended(with_kp, rounds, pair_rows, fs, progress, cancelled, timing,
+                              radius_px=epipolar_px, **track_options)
+        refused = rounds["refused"]
     T = built.num_points
     if not tr.kept.any():
         raise ModelError(f"no point survived: {sum(n_kp)} keypoints, {stages.get('depth_support', stages.get('mutual', 0))} "
@@ -220,14 +227,14 @@ def _stores(cache, feature_settings, match_settings):
             tmp.cleanup()
 
 
-def _points_in_rounds(scene, n_kp, matches, pairs, features, progress, cancelled, timing, radius_px, **options):
+def _points_in_rounds(scene, n_kp, matches, progress, cancelled, timing, **options):
     """Tracks from the matches, retriangulated (`retriangulate_tracks`), in
     rounds: a wrong match that joined two points' tracks leaves one of them
     as outliers, and their keypoints' matches make tracks again in the next
-    round. Then each point (and each two-view point that lacked a verified
-    match) looks for its keypoint in the images paired with its own
-    (`multiview.extend_tracks`), and those tracks are retriangulated again.
-    Returns (the scene with every track, their TrackResult, joins refused)."""
+    round. Returns what `_extended` takes: {parts: each round's scene of
+    tracks, results: their TrackResults, refused: joins refused,
+    verified_pairs, unverified_points (`_two_views_verified`), used: the
+    keypoints (global ids) the kept points took}."""
     a, b, cost, ver = matches
     used = np.zeros(int(np.sum(n_kp)), bool)
     parts, results, refused, verified_pairs, unverified_points = [], [], 0, [], []
@@ -253,7 +260,19 @@ def _points_in_rounds(scene, n_kp, matches, pairs, features, progress, cancelled
         results.append(tr)
         if not tr.kept.any():
             break
-    built, tr = _joined(scene, parts), concat(results)
+    return dict(parts=parts, results=results, refused=refused, verified_pairs=verified_pairs,
+                unverified_points=unverified_points, used=used)
+
+
+def _extended(scene, rounds, pairs, features, progress, cancelled, timing, radius_px, **options):
+    """Each point of `_points_in_rounds` (and each two-view point that
+    lacked a verified match) looks for its keypoint in the images paired
+    with its own (`multiview.extend_tracks`), and those tracks are
+    retriangulated again. Returns (the scene with every track, their
+    TrackResult)."""
+    parts, verified_pairs, used = rounds["parts"], rounds["verified_pairs"], rounds["used"]
+    built, tr = _joined(scene, parts), concat(rounds["results"])
+    unverified_points = rounds["unverified_points"]
     X = np.where(np.isnan(tr.points), np.concatenate(unverified_points), tr.points)
     # the kept points, and the two-view ones without a verified match whose
     # keypoints no kept point (nor an earlier such one) has taken
@@ -288,7 +307,7 @@ def _points_in_rounds(scene, n_kp, matches, pairs, features, progress, cancelled
         built = _joined(scene, [ext, built.subset_tracks(rest)])
         tr = concat([tr_ext, subset(tr, _joined(scene, parts), rest)])
     timing.update({f"triangulate.{k}": v for k, v in tr.timing_s.items()})
-    return built, tr, refused
+    return built, tr
 
 
 def _with_tracks(scene, ptr, img, kp):

@@ -141,8 +141,8 @@ class MatchStore(_Store):
         matcher, the matches left after each stage."""
         g = self.file[pair_key(*pair)]
         m = g["matches0"][()]
-        i0 = np.flatnonzero(m >= 0)
-        return (i0, m[i0].astype(np.int64), -g["matching_scores0"][()][i0], g["verified0"][()][i0],
+        i0 = np.flatnonzero(m >= 0).astype(np.int32)
+        return (i0, m[i0], -g["matching_scores0"][()][i0], g["verified0"][()][i0],
                 json.loads(g.attrs["stages"]))
 
     def stages(self, pair):
@@ -179,10 +179,10 @@ class MatchMemory:
         return tuple(pair) in self.pairs
 
     def put(self, pair, n0, i0, i1, error, verified=None, stages=None, pending=None):
-        i0 = np.asarray(i0, np.int64)
-        order = np.argsort(i0, kind="stable")   # as matches0 gives them back: by keypoint of image 0
+        i0 = np.asarray(i0, np.int32)   # keypoint indices as matches0 holds them
+        order = np.argsort(i0, kind="stable")   # and in its order: by keypoint of image 0
         k = len(i0)
-        self.pairs[tuple(pair)] = [i0[order], np.asarray(i1, np.int64)[order],
+        self.pairs[tuple(pair)] = [i0[order], np.asarray(i1, np.int32)[order],
                                    np.asarray(error, np.float64)[order],
                                    (np.ones(k, bool) if verified is None else np.asarray(verified, bool))[order],
                                    dict(stages or {}),
@@ -208,7 +208,7 @@ class MatchMemory:
         pass
 
     def close(self):
-        pass
+        self.pairs.clear()   # as a closed file: the matches are gone
 
     def __enter__(self):
         return self

@@ -61,7 +61,8 @@ def test_signals_at_random_moments(tmp_path, entry):
     to report: a traceback is tolerated only when none of its frames is angtri's."""
     if not Path(entry[0]).exists():
         pytest.skip("console script not installed")
-    bare = max(_wall([PY, "-c", "pass"]) for _ in range(3))   # CPython's own start-up
+    # CPython's own start-up, up to where angtri's handlers go in (`angtri.cli.run`'s first line)
+    bare = max(_wall([PY, "-c", "import angtri.cli"]) for _ in range(3))
     t = time.perf_counter()
     warm = start(tmp_path / "warm", entry=entry)
     warm.communicate(timeout=120)
