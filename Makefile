@@ -61,6 +61,7 @@ bench: install
 	$(BIN)/python benchmarks/bench_retriangulate.py
 	$(BIN)/python benchmarks/bench_pair.py
 	$(BIN)/python benchmarks/bench_triangulate.py
+	$(BIN)/python benchmarks/bench_triangulate.py --street --scene street
 
 fixtures: install
 	$(BIN)/python data_fixtures/make_fixtures.py

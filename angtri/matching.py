@@ -202,11 +202,13 @@ def _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q, k):
 @njit(cache=True, fastmath=True, inline="always")
 def _dist(dq, dk, q, k):
     """Squared L2 distance of the uint8 descriptors dq[q] and dk[k], exact
-    in int32 (128 x 255^2 < 2^31)."""
+    in int32 (256 x 255^2 < 2^31). Each step cast back to its narrow type:
+    numba widens integer arithmetic to int64, which halves the SIMD lanes
+    (8.2 ns against 17.5 ns for 128 bytes, on this VM's Zen 4)."""
     d = np.int32(0)
     for j in range(dq.shape[1]):
-        e = np.int32(dq[q, j]) - np.int32(dk[k, j])
-        d += e * e
+        e = np.int16(np.int16(dq[q, j]) - np.int16(dk[k, j]))
+        d = np.int32(d + np.int32(np.int32(e) * np.int32(e)))
     return d
 
 
@@ -325,9 +327,14 @@ def epipolar_match(f0, f1, d0, d1, R, t, tol, ratio=0.7, binary=False, with_rati
     s0, s1 = np.linalg.norm(c0, axis=1), np.linalg.norm(c1, axis=1)
     ph0, ph1 = _plane_angles(c0, t), _plane_angles(c1, t)
     sin_tol, sin_far = math.sin(tol), math.sin(min(4 * tol, math.pi / 2))
-    # tiers of |t x m| (sine of the angle to the epipole): a tight window
-    # for the many rays far from the epipole, a wider one for the few near it
-    tiers = np.array([0.5, 0.1, min(0.1, 20 * sin_tol), 0.0])
+    # tiers of |t x m| (sine of the angle to the epipole), a factor sqrt(2)
+    # apart down to 2 sin_tol: a query's window in a tier is at most sqrt(2)
+    # wider than the band its candidates there lie in. (Four tiers, 0.5,
+    # 0.1, 0.1 and 0, tested 12.6 rays per candidate on a video walking
+    # forward, where many rays lie near the epipole; these test 3.7, half of
+    # them on the wrong side of the epipole, which the cheirality test drops.)
+    steps = int(max(1, math.ceil(2 * math.log2(1 / max(2 * sin_tol, 1e-6)))))
+    tiers = np.array([2 ** (-k / 2) for k in range(1, steps)] + [0.0])
     n0_, n1_ = len(m0), len(m1)
     tier = np.searchsorted(-tiers, -np.nan_to_num(s1), side="left")   # s1 >= tiers[tier]
     perm = np.lexsort((ph1, tier))

@@ -8,8 +8,10 @@ model), observations over 4 px, wall time and peak memory of each command
 processes included, their shared pages once).
 
 Run: make bench, or python benchmarks/bench_triangulate.py [--no-peer]
-[--scene NAME ...] [--width 480] (skips what ../shared/realdata lacks;
---width: small-frame copies, images and cameras resized)."""
+[--scene NAME ...] [--width 480] [--street] (skips what ../shared/realdata
+lacks; --width: small-frame copies, images and cameras resized; --street:
+also the rendered 302-frame street video of `street_proxy.py`, its peer
+matching sequentially)."""
 import argparse
 import os
 import subprocess
@@ -104,9 +106,14 @@ def resized(model, images, width, out):
     return out / "sparse", out / "images"
 
 
-def scenes(tmp):
-    """(name, model, images, video) of each real scene present."""
+def scenes(tmp, street=False):
+    """(name, model, images, video) of each real scene present (and the
+    street proxy)."""
     out = []
+    if street:
+        import street_proxy
+        model, images = street_proxy.main(Path(tmp) / "street", real=REAL)
+        out.append(("street video proxy (302 frames 480x270)", model, images, True))
     if (REAL / "phone_beer_video_colmap").is_dir():
         d = REAL / "phone_beer_video_colmap"
         out.append(("phone video (71 frames 720x1280)", d / "sparse" / "0", d / "images", True))
@@ -125,9 +132,10 @@ def main():
     ap.add_argument("--scene", action="append", help="only scenes whose name starts with this")
     ap.add_argument("--width", type=int, help="each scene resized to this width first (small frames); "
                     "the video's peer then matches sequentially, 20 frames ahead")
+    ap.add_argument("--street", action="store_true", help="also the rendered street video (street_proxy.py)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        todo = [s for s in scenes(tmp) if not a.scene or any(s[0].startswith(n) for n in a.scene)]
+        todo = [s for s in scenes(tmp, a.street) if not a.scene or any(s[0].startswith(n) for n in a.scene)]
         if not todo:
             print(f"no real scenes at {REAL}: skipped")
             return
@@ -135,7 +143,7 @@ def main():
         print("| scene | run | points | mean / median px | obs > 4 px | wall s | peak MB |")
         print("|---|---|---|---|---|---|---|")
         for name, model, images, video in todo:
-            extra = []
+            extra = ["--pairing", "sequential", "--overlap", "20"] if video and name.startswith("street") else []
             if a.width:
                 model, images = resized(model, images, a.width, Path(tmp) / "small")
                 name = f"{name.split(' (')[0]} at width {a.width}"

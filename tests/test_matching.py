@@ -2,6 +2,7 @@
 import math
 
 import numpy as np
+import pytest
 
 import angtri
 from angtri import synthetic
@@ -33,12 +34,13 @@ def test_epipolar_candidates_are_the_l1_correction():
     assert 0.2 < expect.mean() < 0.95  # both sides of the threshold are exercised
 
 
-def test_epipolar_match_is_the_brute_force_mutual_nearest():
+@pytest.mark.parametrize("tol_deg", [1.0, 0.1])   # 10 and 17 tiers of distance to the epipole
+def test_epipolar_match_is_the_brute_force_mutual_nearest(tol_deg):
     """Random SIFT-like descriptors: the banded search returns, for each
     keypoint, the nearest (squared L2) of its brute-force candidates, and
     the mutual ones; ties aside, exactly."""
     rng = np.random.default_rng(8)
-    n, tol = 600, math.radians(1.0)
+    n, tol = 600, math.radians(tol_deg)
     R, t = synthetic.rotation([0.05, 0.1, 0.0]), np.array([0.8, 0.1, 0.2])
     f0 = synthetic.random_directions(n, rng)
     f0[:, 2] = np.abs(f0[:, 2])
