@@ -593,17 +593,19 @@ def dense_check(g0, g1, xy0, xy1, J, e0, e1, scale0=1.0, scale1=1.0, radius=4, r
     return fwd & bwd
 
 
-def depth_support(xy, depth, k=16, need=4, rel=0.02):
+def depth_support(xy, depth, k=16, need=4, rel=0.02, query=None):
     """True where at least `need` of the k nearest others (in image 0) have
-    a depth within `rel` of the point's own."""
+    a depth within `rel` of the point's own; for the points `query`
+    (indices) only, if given (their neighbours still among all)."""
     from scipy.spatial import cKDTree
     n = len(xy)
+    q = np.arange(n) if query is None else np.asarray(query, np.int64)
     if n <= need:
-        return np.zeros(n, bool)
-    _, nb = cKDTree(xy).query(xy, min(k + 1, n))
+        return np.zeros(len(q), bool)
+    _, nb = cKDTree(xy).query(xy[q], min(k + 1, n))
     nb = nb[:, 1:]
-    close = np.abs(depth[nb] - depth[:, None]) <= rel * depth[:, None]
-    return close.sum(1) >= need
+    d = depth[q][:, None]
+    return (np.abs(depth[nb] - d) <= rel * d).sum(1) >= need
 
 
 # --- the matcher ------------------------------------------------------------------------
@@ -771,6 +773,6 @@ def verify_dense(pm: PairMatches, f0, f1, cam0, cam1, R, t, dense, which, suppor
     good = np.asarray(support, bool).copy()
     good[which[out]] = True
     g = np.flatnonzero(good)
-    sup = np.zeros(len(pm.i0), bool)
-    sup[g] = depth_support(f0.xy[pm.i0[g]], np.linalg.norm(pm.points[g], axis=1))
-    return out & sup[which]
+    asked = np.searchsorted(g, which[out])   # the passed ones' places among the good
+    out[out] = depth_support(f0.xy[pm.i0[g]], np.linalg.norm(pm.points[g], axis=1), query=asked)
+    return out

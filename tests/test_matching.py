@@ -132,3 +132,23 @@ def test_deferred_dense_check_verifies_the_same_matches():
     got = set(zip(part.i0[which[ok]].tolist(), part.i1[which[ok]].tolist()))
     want = set(zip(whole.i0.tolist(), whole.i1.tolist()))
     assert len(want) > 500 and got == want
+
+
+def test_depth_support_against_brute_force():
+    """A point is supported when `need` of its k nearest others (image 0)
+    lie within `rel` of its depth; asked for some points only, the same
+    answer for those (their neighbours still among all)."""
+    from angtri.matching import depth_support
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0, 100, (400, 2))
+    depth = np.where(xy[:, 0] < 50, 10.0, 20.0) * (1 + rng.normal(0, 0.012, 400))
+    depth[rng.choice(400, 40, replace=False)] *= 1.5            # outliers off their surface
+    D = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    np.fill_diagonal(D, np.inf)
+    nb = np.argsort(D, axis=1, kind="stable")[:, :16]
+    want = (np.abs(depth[nb] - depth[:, None]) <= 0.02 * depth[:, None]).sum(1) >= 4
+    got = depth_support(xy, depth)
+    np.testing.assert_array_equal(got, want)
+    assert 0.5 < want.mean() < 0.95
+    some = rng.choice(400, 50, replace=False)
+    np.testing.assert_array_equal(depth_support(xy, depth, query=some), want[some])
