@@ -20,6 +20,8 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 
+import numpy as np
+
 from .control import Stage
 
 MIN_ITEMS = 100   # fewer pairs run in the calling process: a worker costs ~1 s to start, and for
@@ -99,7 +101,10 @@ class Workers:
 
     def _start(self):
         ctx = multiprocessing.get_context("spawn")
-        args = (self.images.scene, self.images.paths, str(self.images.store.path) if self.features else None)
+        scene = self.images.scene   # its cameras, poses and names: the model's own keypoints stay here
+        scene = scene.with_keypoints([np.empty((0, 2))] * scene.num_images)   # (1.4 MB of the phone video's
+        # 113 k, which the spawn's pipe took 0.23 s a worker to pass)
+        args = (scene, self.images.paths, str(self.images.store.path) if self.features else None)
         with _children_ignore_signals():
             self.pool = ProcessPoolExecutor(self.n, mp_context=ctx, initializer=_start, initargs=args)
             futures = [self.pool.submit(_ready) for _ in range(self.n)]   # spawns them all
