@@ -202,7 +202,7 @@ def _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q, k):
 @njit(cache=True, fastmath=True, inline="always")
 def _dist(dq, dk, q, k):
     """Squared L2 distance of the uint8 descriptors dq[q] and dk[k], exact
-    in int32 (256 x 255^2 < 2^31). Each step cast back to its narrow type:
+    in int32 (up to 33,000 dimensions of 0..255). Each step cast back to its narrow type:
     numba widens integer arithmetic to int64, which halves the SIMD lanes
     (8.2 ns against 17.5 ns for 128 bytes, on this VM's Zen 4)."""
     d = np.int32(0)
