@@ -148,13 +148,20 @@ def flat_matches(n_keypoints, matches):
             np.concatenate([np.asarray(m[5], bool) if len(m) > 5 else np.ones(len(m[1]), bool) for m in matches]))
 
 
-def build_tracks(n_keypoints, matches):
+def join_order(cost, verified):
+    """The order `build_tracks` joins matches in: verified first, then by
+    cost, ties as they come (a stable sort)."""
+    return np.lexsort((cost, ~np.asarray(verified, bool)))
+
+
+def build_tracks(n_keypoints, matches, ordered=False):
     """Tracks from pairwise matches.
 
     n_keypoints: keypoints per image; matches: list of (image a, keypoints
     (K,), image b, keypoints (K,), cost (K,)[, verified (K,)]) with images
     as indices, or their `flat_matches`. Matches are joined verified first,
-    then lowest cost first; a join that would put two keypoints of one
+    then lowest cost first (ordered: the flat matches come in that order
+    already, `join_order`); a join that would put two keypoints of one
     image into a track is refused, so tracks split there. Returns (ptr
     (T+1,), image (M,), keypoint (M,), refused, verified pairs (V, 2) of
     global keypoint ids, each row sorted): CSR tracks of two or more
@@ -162,7 +169,7 @@ def build_tracks(n_keypoints, matches):
     off = np.concatenate([[0], np.cumsum(n_keypoints)]).astype(np.int64)
     N = int(off[-1])
     a, b, cost, verified = matches if isinstance(matches, tuple) else flat_matches(n_keypoints, matches)
-    order = np.lexsort((cost, ~verified))
+    order = slice(None) if ordered else join_order(cost, verified)
     image_of = np.repeat(np.arange(len(n_keypoints)), n_keypoints).astype(np.int64)
     parent = np.arange(N, dtype=np.int64)
     first = np.arange(N, dtype=np.int64)

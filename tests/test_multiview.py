@@ -123,3 +123,30 @@ def test_image_cache_keeps_the_most_recent_rows(tmp_path):
 def cam_rays_of(scene, store, row):
     from angtri.cameras import cam_rays
     return cam_rays(scene.camera(row), store.get(scene.names[row]).xy)
+
+
+def test_tracks_from_matches_sorted_once_are_the_same():
+    # triangulate sorts the matches once for its rounds (`join_order`)
+    from angtri.multiview import join_order
+    rng = np.random.default_rng(5)
+    n_kp = [40, 35, 50, 30, 45]
+    off = np.concatenate([[0], np.cumsum(n_kp)])
+    a, b = [], []
+    for i in range(5):
+        for j in range(i + 1, 5):
+            k = 60
+            a += list(off[i] + rng.integers(0, n_kp[i], k))
+            b += list(off[j] + rng.integers(0, n_kp[j], k))
+    a, b = np.array(a), np.array(b)
+    cost = rng.integers(0, 20, len(a)).astype(float)       # ties: the stable order decides
+    ver = rng.random(len(a)) < 0.3
+    want = build_tracks(n_kp, (a, b, cost, ver))
+    o = join_order(cost, ver)
+    got = build_tracks(n_kp, (a[o], b[o], cost[o], ver[o]), ordered=True)
+    for w, g in zip(want[:4], got[:4]):
+        np.testing.assert_array_equal(w, g)
+    assert want[3] > 0 and len(want[0]) > 20
+    assert {tuple(p) for p in want[4]} == {tuple(p) for p in got[4]}
+    shuffled = rng.permutation(len(a))   # not in order: other tracks (the check can fail)
+    bad = build_tracks(n_kp, (a[shuffled], b[shuffled], cost[shuffled], ver[shuffled]), ordered=True)
+    assert bad[3] != want[3] or not np.array_equal(bad[2], want[2])

@@ -19,6 +19,7 @@ from tests.helpers import FIXTURES, ROOT
 
 def _probe(context, row):   # runs where the Workers put it
     scene, images = context
+    time.sleep(0.005)   # long enough a task that a worker still starting gets some
     return (os.getpid(), signal.getsignal(signal.SIGINT) is signal.SIG_IGN,
             signal.getsignal(signal.SIGTERM) is signal.SIG_IGN, len(images.features(row)), scene.names[row])
 
@@ -48,7 +49,7 @@ def _handlers():
 
 
 def test_workers_answer_as_this_process_and_ignore_ctrl_c(images):
-    rows = list(range(images.scene.num_images)) * 30
+    rows = list(range(images.scene.num_images)) * 100   # 2 s of work for one worker
     assert len(rows) >= _pool.MIN_ITEMS
     before = _handlers()
     with _pool.Workers(images, 2) as pool:

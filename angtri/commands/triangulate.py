@@ -155,8 +155,9 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
         with_kp = scene.with_keypoints([fs.get(name).xy for name in scene.names])
         # the verified flags as verify_pairs left them (the matches are as they were)
         a, b, cost, ver = multiview.flat_matches(n_kp, found)
-        ok = ver | third
+        ok = np.flatnonzero(ver | third)
         stages["third_view_confirmed"] = int(third.sum())
+        ok = ok[multiview.join_order(cost[ok], ver[ok])]   # sorted once for every round
         joins = (a[ok], b[ok], cost[ok], ver[ok])
         del found, a, b, cost, ver, ok, third   # the pairs' matches, not needed from here on
         ms.close()
@@ -231,10 +232,12 @@ def _points_in_rounds(scene, n_kp, matches, progress, cancelled, timing, **optio
     """Tracks from the matches, retriangulated (`retriangulate_tracks`), in
     rounds: a wrong match that joined two points' tracks leaves one of them
     as outliers, and their keypoints' matches make tracks again in the next
-    round. Returns what `_extended` takes: {parts: each round's scene of
-    tracks, results: their TrackResults, refused: joins refused,
-    verified_pairs, unverified_points (`_two_views_verified`), used: the
-    keypoints (global ids) the kept points took}."""
+    round. matches: flat (a, b, cost, verified), in `multiview.join_order`
+    (sorted once; each round's subset stays in order). Returns what
+    `_extended` takes: {parts: each round's scene of tracks, results: their
+    TrackResults, refused: joins refused, verified_pairs,
+    unverified_points (`_two_views_verified`), used: the keypoints (global
+    ids) the kept points took}."""
     a, b, cost, ver = matches
     used = np.zeros(int(np.sum(n_kp)), bool)
     parts, results, refused, verified_pairs, unverified_points = [], [], 0, [], []
@@ -243,7 +246,8 @@ def _points_in_rounds(scene, n_kp, matches, progress, cancelled, timing, **optio
         if not free.any():
             break
         t0 = time.perf_counter()
-        ptr, img, kp, r, verified = multiview.build_tracks(n_kp, (a[free], b[free], cost[free], ver[free]))
+        ptr, img, kp, r, verified = multiview.build_tracks(n_kp, (a[free], b[free], cost[free], ver[free]),
+                                                           ordered=True)
         refused += r
         verified_pairs.append(verified)
         T = len(ptr) - 1
