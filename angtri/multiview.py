@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import matching
-from .cameras import cam_rays, project
+from .cameras import _closed_pixel, cam_rays, project
 from .control import Stage
 from .io.colmap import ModelError
 
@@ -43,11 +43,39 @@ def view_overlap(cams, poses, grid=(16, 12), depths=(1, 2, 4, 8, 16, 32, 64)):
     samples = np.concatenate(samples)
     seen = np.zeros((n, n))
     for j, (cam, (R, t)) in enumerate(zip(cams, poses)):   # every camera's samples at once
-        u, v = project(cam, samples @ R.T + t).T   # NaN (not in view) fails every test below
-        ok = (u >= 0) & (u <= cam.width) & (v >= 0) & (v <= cam.height)
-        seen[:, j] = ok.reshape(n, -1).mean(1)
+        seen[:, j] = _seen_by(cam, R, t, samples, n)
         seen[j, j] = 0.0
     return (seen + seen.T) / 2
+
+
+def _seen_by(cam, R, t, samples, n):
+    """(n,) share of each of n equal runs of world points `samples` that the
+    camera (cam_from_world R, t) sees inside its image."""
+    from .cameras import _closed_form
+    closed = _closed_form(cam)
+    if closed is not None:   # fused: 1,000 frames' samples are 1.3 M points for each camera
+        out = np.empty(n)
+        _seen_closed(closed[0], closed[1], float(cam.width), float(cam.height), np.asarray(R, np.float64),
+                     np.asarray(t, np.float64), samples, len(samples) // n, out)
+        return out
+    u, v = project(cam, samples @ R.T + t).T   # NaN (not in view) fails every test below
+    return ((u >= 0) & (u <= cam.width) & (v >= 0) & (v <= cam.height)).reshape(n, -1).mean(1)
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _seen_closed(distorted, p, width, height, R, t, samples, per, out):
+    """`_seen_by` for a closed-form camera model (`cameras._closed_pixel`)."""
+    for i in prange(len(out)):
+        c = 0
+        for m in range(i * per, (i + 1) * per):
+            X0, X1, X2 = samples[m, 0], samples[m, 1], samples[m, 2]
+            x = R[0, 0] * X0 + R[0, 1] * X1 + R[0, 2] * X2 + t[0]
+            y = R[1, 0] * X0 + R[1, 1] * X1 + R[1, 2] * X2 + t[1]
+            z = R[2, 0] * X0 + R[2, 1] * X1 + R[2, 2] * X2 + t[2]
+            u, v = _closed_pixel(distorted, p, x, y, z, True)
+            if u >= 0 and u <= width and v >= 0 and v <= height:
+                c += 1
+        out[i] = c / per
 
 
 def select_pairs(scene):

@@ -150,3 +150,20 @@ def test_tracks_from_matches_sorted_once_are_the_same():
     shuffled = rng.permutation(len(a))   # not in order: other tracks (the check can fail)
     bad = build_tracks(n_kp, (a[shuffled], b[shuffled], cost[shuffled], ver[shuffled]), ordered=True)
     assert bad[3] != want[3] or not np.array_equal(bad[2], want[2])
+
+
+@pytest.mark.parametrize("model, params", [("PINHOLE", [500.0, 480.0, 320.0, 240.0]),
+                                           ("OPENCV", [500.0, 480.0, 320.0, 240.0, -0.2, 0.05, 0.001, -0.002])])
+def test_view_overlap_fused_projection_is_numpy_s(model, params):
+    # closed-form models count their samples in one fused kernel
+    from angtri.cameras import project
+    from angtri.multiview import _seen_by
+    rng = np.random.default_rng(6)
+    cam = synthetic.camera(model, 640, 480, params)
+    R, t = synthetic.rotation([0.1, -0.2, 0.05]), np.array([0.3, -0.1, 0.5])
+    samples = rng.normal(0, 1, (7 * 500, 3)) + [0.0, 0.0, 3.0]
+    u, v = project(cam, samples @ R.T + t).T
+    want = ((u >= 0) & (u <= 640) & (v >= 0) & (v <= 480)).reshape(7, -1).mean(1)
+    got = _seen_by(cam, R, t, samples, 7)
+    assert 0.1 < want.mean() < 0.9
+    np.testing.assert_allclose(got, want, atol=1.5 / 500)   # a sample on the border may fall either way
