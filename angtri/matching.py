@@ -202,9 +202,10 @@ def _candidate(mq, cq, sq, mk, sk, t, sin_tol, sin_far, q, k):
 @njit(cache=True, fastmath=True, inline="always")
 def _dist(dq, dk, q, k):
     """Squared L2 distance of the uint8 descriptors dq[q] and dk[k], exact
-    in int32 (up to 33,000 dimensions of 0..255). Each step cast back to its narrow type:
-    numba widens integer arithmetic to int64, which halves the SIMD lanes
-    (8.2 ns against 17.5 ns for 128 bytes, on this VM's Zen 4)."""
+    in int32 (up to 33,000 dimensions of 0..255). Each step is cast back to
+    its narrow type: numba widens integer arithmetic to int64, which halves
+    the SIMD lanes (8.2 ns against 17.5 ns for 128 bytes alone on this VM's
+    Zen 4; the search kernel, bound by its tests, gained about 4%)."""
     d = np.int32(0)
     for j in range(dq.shape[1]):
         e = np.int16(np.int16(dq[q, j]) - np.int16(dk[k, j]))

@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import matching
-from .cameras import _closed_pixel, cam_rays, project
+from .cameras import _closed_form, _closed_pixel, cam_rays, project
 from .control import Stage
 from .io.colmap import ModelError
 
@@ -51,7 +51,6 @@ def view_overlap(cams, poses, grid=(16, 12), depths=(1, 2, 4, 8, 16, 32, 64)):
 def _seen_by(cam, R, t, samples, n):
     """(n,) share of each of n equal runs of world points `samples` that the
     camera (cam_from_world R, t) sees inside its image."""
-    from .cameras import _closed_form
     closed = _closed_form(cam)
     if closed is not None:   # fused: 1,000 frames' samples are 1.3 M points for each camera
         out = np.empty(n)
