@@ -61,7 +61,8 @@ bench: install
 	$(BIN)/python benchmarks/bench_retriangulate.py
 	$(BIN)/python benchmarks/bench_pair.py
 	$(BIN)/python benchmarks/bench_triangulate.py
-	$(BIN)/python benchmarks/bench_triangulate.py --street --scene street
+	$(BIN)/python benchmarks/bench_triangulate.py --proxy street --proxy rig --proxy rig640 --proxy ring \
+		--scene street --scene rig --scene ring
 
 fixtures: install
 	$(BIN)/python data_fixtures/make_fixtures.py

@@ -570,8 +570,12 @@ def dense_factor(f0, f1, cam0, cam1):
 
 
 def dense_image(gray, upsample):
-    """The float32 pixels the dense check compares: the gray image at the
-    resolution SIFT ran at (enlarged by the factor `upsample`)."""
+    """The pixels the dense check compares: the gray image at the resolution
+    SIFT ran at (enlarged by the factor `upsample`, as float32), or the uint8
+    image itself where SIFT took it as it is (the same values, a quarter of
+    the bytes: 2 MB a 1080p frame, in each worker's image cache)."""
+    if upsample == 1.0 and gray.dtype == np.uint8:
+        return np.ascontiguousarray(gray)
     g = np.ascontiguousarray(gray, dtype=np.float32)
     if upsample != 1.0:
         import cv2

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit, prange
 
-from . import matching
+from . import _pool, matching
 from .cameras import _closed_form, _closed_pixel, cam_rays, project
 from .control import Stage
 from .io.colmap import ModelError
@@ -164,14 +164,17 @@ def _union_consistent(parent, image_of, first, nxt, a, b):
 
 def flat_matches(n_keypoints, matches):
     """(a, b, cost, verified) of `matches` (as `build_tracks` takes them) as
-    flat arrays, keypoints as global ids: the offset of the image's
-    keypoints plus the keypoint."""
+    flat arrays, keypoints as global ids (int32: the offset of the image's
+    keypoints plus the keypoint), costs as float32: 13 bytes a match (a
+    300-frame 1080p video has 38 M)."""
     off = np.concatenate([[0], np.cumsum(n_keypoints)]).astype(np.int64)
+    if off[-1] >= 2**31:
+        raise ValueError(f"{off[-1]} keypoints: more than int32 ids hold")
     if not matches:
-        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0), np.empty(0, bool)
-    return (np.concatenate([off[m[0]] + np.asarray(m[1], np.int64) for m in matches]),
-            np.concatenate([off[m[2]] + np.asarray(m[3], np.int64) for m in matches]),
-            np.concatenate([np.asarray(m[4], float) for m in matches]),
+        return np.empty(0, np.int32), np.empty(0, np.int32), np.empty(0, np.float32), np.empty(0, bool)
+    return (np.concatenate([(off[m[0]] + np.asarray(m[1], np.int64)).astype(np.int32) for m in matches]),
+            np.concatenate([(off[m[2]] + np.asarray(m[3], np.int64)).astype(np.int32) for m in matches]),
+            np.concatenate([np.asarray(m[4], np.float32) for m in matches]),
             np.concatenate([np.asarray(m[5], bool) if len(m) > 5 else np.ones(len(m[1]), bool) for m in matches]))
 
 
@@ -214,41 +217,60 @@ def build_tracks(n_keypoints, matches, ordered=False):
     return ptr, img, nodes - off[img], int(refused), pairs
 
 
-def third_view_confirmed(n_keypoints, a, b):
-    """(E,) bool per match (a[e], b[e]) (global keypoint ids, as
-    `flat_matches` gives them): whether a third image's keypoint is matched
-    to both of its keypoints (the three form a triangle of matches, each
-    pair within its own epipolar band, so one 3D point explains all three)."""
-    N = int(np.sum(n_keypoints))
+def third_view_confirmed(n_keypoints, matches):
+    """(E,) bool per match of `matches` (as `flat_matches` takes them, in its
+    order): whether a third image's keypoint is matched to both of its
+    keypoints (the three form a triangle of matches, each pair within its
+    own epipolar band, so one 3D point explains all three). Made pair by
+    pair, without flat arrays of the matches: the neighbour lists, 4 bytes
+    an entry, are all it holds (`_adjacency_*`)."""
+    off = np.concatenate([[0], np.cumsum(n_keypoints)]).astype(np.int64)
+    N = int(off[-1])
     if N >= 2**31:
         raise ValueError(f"{N} keypoints: more than int32 ids hold")
-    ptr, nb = _adjacency(N, a, b)
-    out = np.zeros(len(a), np.bool_)
-    _triangles(a, b, ptr, nb, out)
+    ptr = np.zeros(N + 1, np.int64)
+    for m in matches:
+        _adjacency_count(ptr, np.asarray(m[1]), np.asarray(m[3]), off[m[0]], off[m[2]])
+    np.cumsum(ptr, out=ptr)
+    fill = ptr[:-1].copy()
+    nb = np.empty(ptr[N], np.int32)
+    for m in matches:
+        _adjacency_fill(fill, nb, np.asarray(m[1]), np.asarray(m[3]), off[m[0]], off[m[2]])
+    del fill
+    _adjacency_sort(ptr, nb)
+    out = np.zeros(sum(len(m[1]) for m in matches), np.bool_)
+    k = 0
+    for m in matches:
+        _triangles(np.asarray(m[1]), np.asarray(m[3]), off[m[0]], off[m[2]], ptr, nb, out[k:k + len(m[1])])
+        k += len(m[1])
     return out
 
 
 @njit(cache=True)
-def _adjacency(N, a, b):
-    """CSR neighbour lists (ptr (N+1,), nb (2E,) int32, each list sorted) of
-    the undirected edges (a[e], b[e]) over N nodes: a counting sort, 4
-    bytes an entry (a sort of both directions' int64 pairs took 40)."""
-    ptr = np.zeros(N + 1, np.int64)
-    for e in range(len(a)):
-        ptr[a[e] + 1] += 1
-        ptr[b[e] + 1] += 1
-    for x in range(N):
-        ptr[x + 1] += ptr[x]
-    fill = ptr[:-1].copy()
-    nb = np.empty(ptr[N], np.int32)
-    for e in range(len(a)):
-        nb[fill[a[e]]] = b[e]
-        fill[a[e]] += 1
-        nb[fill[b[e]]] = a[e]
-        fill[b[e]] += 1
-    for x in range(N):
+def _adjacency_count(ptr, i0, i1, oa, ob):
+    """Degrees (at ptr[x + 1]) of the undirected edges (oa + i0[e], ob + i1[e])."""
+    for e in range(len(i0)):
+        ptr[oa + i0[e] + 1] += 1
+        ptr[ob + i1[e] + 1] += 1
+
+
+@njit(cache=True)
+def _adjacency_fill(fill, nb, i0, i1, oa, ob):
+    """Both directions of the edges into the CSR neighbour lists nb (int32),
+    fill[x] the next free entry of node x's (a counting sort: 4 bytes an
+    entry, where a sort of both directions' int64 pairs took 40)."""
+    for e in range(len(i0)):
+        x, y = oa + i0[e], ob + i1[e]
+        nb[fill[x]] = y
+        fill[x] += 1
+        nb[fill[y]] = x
+        fill[y] += 1
+
+
+@njit(cache=True)
+def _adjacency_sort(ptr, nb):
+    for x in range(len(ptr) - 1):
         nb[ptr[x]:ptr[x + 1]].sort()
-    return ptr, nb
 
 
 def extend_tracks(scene, X, tracks, pairs, features, used, radius_px, cancelled=None):
@@ -295,6 +317,8 @@ def extend_tracks(scene, X, tracks, pairs, features, used, radius_px, cancelled=
     near = np.zeros(scene.num_points, bool)
     for j in range(I):
         checkpoint(cancelled)
+        if j % 32 == 31:   # each image's descriptors and candidates, under glibc's mmap threshold
+            _pool.give_back_memory()
         near[:] = False   # the tracks seen in a partner of j, not in j
         for p in partners[j]:
             if p in in_image:
@@ -332,11 +356,13 @@ def extend_tracks(scene, X, tracks, pairs, features, used, radius_px, cancelled=
 
 
 @njit(cache=True, parallel=True)
-def _triangles(a, b, ptr, nb, out):
-    """out[e]: the sorted neighbour lists nb[ptr[x]:ptr[x+1]] of a[e] and b[e] share a node."""
-    for e in prange(len(a)):
-        i, j = ptr[a[e]], ptr[b[e]]
-        ie, je = ptr[a[e] + 1], ptr[b[e] + 1]
+def _triangles(i0, i1, oa, ob, ptr, nb, out):
+    """out[e]: the sorted neighbour lists nb[ptr[x]:ptr[x+1]] of x = oa + i0[e]
+    and y = ob + i1[e] share a node."""
+    for e in prange(len(i0)):
+        x, y = oa + i0[e], ob + i1[e]
+        i, j = ptr[x], ptr[y]
+        ie, je = ptr[x + 1], ptr[y + 1]
         while i < ie and j < je:
             if nb[i] == nb[j]:
                 out[e] = True
@@ -449,7 +475,6 @@ def extract(scene, images: ImageCache, store, *, features="sift", max_features=N
     `matching.keypoint_budget` of its size, the others' 8192). Returns the
     number of keypoints per row."""
     from functools import partial
-    from . import _pool
     largest = max(matching.sift_bytes(c.width, c.height, UPSAMPLE_MAX) for c in scene.cameras.values())
     threads = int(max(1, min(max(workers, 2), FEATURE_MEMORY // largest)))
     fn = partial(_detect_rows, threads=threads, features=features, max_features=max_features)

@@ -27,6 +27,9 @@ def main():
         cameras.project(cam, cameras.cam_rays(cam, rng.uniform(0, 480, (64, 2))))
     d = rng.integers(0, 255, (64, 128)).astype(np.uint8)
     matching.epipolar_match(f, f, d, d, np.eye(3), [1.0, 0, 0], 0.01)
+    xy, J, e = rng.uniform(10, 30, (8, 2)), np.broadcast_to(np.eye(2), (8, 2, 2)), np.tile([1.0, 0.0], (8, 1))
+    for g in (rng.integers(0, 255, (40, 40)).astype(np.uint8), rng.uniform(0, 255, (40, 40)).astype(np.float32)):
+        matching.dense_check(g, g, xy, xy, J, e, e)   # images SIFT took as they are, and enlarged ones
     for method in angtri.METHODS:
         for refine in ("angular", "reprojection", "none"):
             scene, _ = synthetic.synthetic_model("pinhole", n_points=30, n_images=3)

@@ -8,10 +8,13 @@ model), observations over 4 px, wall time and peak memory of each command
 processes included, their shared pages once).
 
 Run: make bench, or python benchmarks/bench_triangulate.py [--no-peer]
-[--scene NAME ...] [--width 480] [--street] (skips what ../shared/realdata
-lacks; --width: small-frame copies, images and cameras resized; --street:
-also the rendered 302-frame street video of `street_proxy.py`, its peer
-matching sequentially)."""
+[--scene NAME ...] [--width 480] [--proxy street ...] (skips what
+../shared/realdata lacks; --width: small-frame copies, images and cameras
+resized; --proxy: also a rendered stand-in for a scored capture that
+../shared lacks (`PROXIES`): the street video at 480x270 or 1920x1080
+(`street_proxy.py`, the peer matching sequentially), the lab rig at
+1600x1200 or 640x480 (`rig_proxy.py`), the weakly textured object on a
+ring (`ring_proxy.py`); --street is --proxy street)."""
 import argparse
 import os
 import subprocess
@@ -25,6 +28,11 @@ import numpy as np
 import angtri  # noqa: F401  (zlib before pycolmap)
 import pycolmap
 from angtri import datasets
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import rig_proxy  # noqa: E402
+import ring_proxy  # noqa: E402
+import street_proxy  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = Path(os.environ.get("ANGTRI_REALDATA", ROOT.parent / "shared" / "realdata"))
@@ -106,14 +114,25 @@ def resized(model, images, width, out):
     return out / "sparse", out / "images"
 
 
-def scenes(tmp, street=False):
-    """(name, model, images, video) of each real scene present (and the
-    street proxy)."""
+PROXIES = {   # name: (what, how it is rendered, whether it is a video: the peer matches sequentially)
+    "street": ("street video proxy (302 frames 480x270)", lambda out: street_proxy.main(out, real=REAL), True),
+    "street1080": ("street video proxy (302 frames 1920x1080)",
+                   lambda out: street_proxy.main(out, real=REAL, size=(1920, 1080), ss=1), True),
+    "rig": ("rig proxy (49 images 1600x1200)", lambda out: rig_proxy.main(out, real=REAL), False),
+    "rig640": ("rig proxy (47 images 640x480)",
+               lambda out: rig_proxy.main(out, real=REAL, size=(640, 480), images=47), False),
+    "ring": ("ring proxy (47 images 640x480, weak texture)", lambda out: ring_proxy.main(out, real=REAL), False),
+}
+
+
+def scenes(tmp, proxies=()):
+    """(name, model, images, video) of each rendered proxy asked for and
+    each real scene present."""
     out = []
-    if street:
-        import street_proxy
-        model, images = street_proxy.main(Path(tmp) / "street", real=REAL)
-        out.append(("street video proxy (302 frames 480x270)", model, images, True))
+    for p in proxies:
+        what, render, video = PROXIES[p]
+        model, images = render(Path(tmp) / p)
+        out.append((what, model, images, video))
     if (REAL / "phone_beer_video_colmap").is_dir():
         d = REAL / "phone_beer_video_colmap"
         out.append(("phone video (71 frames 720x1280)", d / "sparse" / "0", d / "images", True))
@@ -132,10 +151,13 @@ def main():
     ap.add_argument("--scene", action="append", help="only scenes whose name starts with this")
     ap.add_argument("--width", type=int, help="each scene resized to this width first (small frames); "
                     "the video's peer then matches sequentially, 20 frames ahead")
-    ap.add_argument("--street", action="store_true", help="also the rendered street video (street_proxy.py)")
+    ap.add_argument("--proxy", action="append", choices=sorted(PROXIES), default=[],
+                    help="also this rendered stand-in for a scored capture ../shared lacks "
+                         "(street_proxy.py, rig_proxy.py, ring_proxy.py)")
+    ap.add_argument("--street", action="append_const", dest="proxy", const="street", help="--proxy street")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        todo = [s for s in scenes(tmp, a.street) if not a.scene or any(s[0].startswith(n) for n in a.scene)]
+        todo = [s for s in scenes(tmp, a.proxy) if not a.scene or any(s[0].startswith(n) for n in a.scene)]
         if not todo:
             print(f"no real scenes at {REAL}: skipped")
             return
@@ -143,7 +165,7 @@ def main():
         print("| scene | run | points | mean / median px | obs > 4 px | wall s | peak MB |")
         print("|---|---|---|---|---|---|---|")
         for name, model, images, video in todo:
-            extra = ["--pairing", "sequential", "--overlap", "20"] if video and name.startswith("street") else []
+            extra = ["--pairing", "sequential", "--overlap", "20"] if video and "proxy" in name else []
             if a.width:
                 model, images = resized(model, images, a.width, Path(tmp) / "small")
                 name = f"{name.split(' (')[0]} at width {a.width}"

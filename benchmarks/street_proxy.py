@@ -8,7 +8,7 @@ sways and turns as a hand-held one does. Rendered by ray casting
 For the benchmarks only (`bench_triangulate.py --street`): the scored
 captures include a 302-frame 480x270 street video that ../shared lacks.
 
-Run: python benchmarks/street_proxy.py OUT [--frames 302]
+Run: python benchmarks/street_proxy.py OUT [--frames 302] [--size 1920x1080 --rays 1]
 (writes OUT/images/*.jpg and the COLMAP text model OUT/sparse)."""
 import argparse
 import glob
@@ -40,8 +40,11 @@ def photos(real=REAL, width=1536):
     return out
 
 
-def render(cam, R, t, textures, ss=2):
-    """BGR uint8 frame of camera `cam` with cam_from_world (R, t)."""
+def render(cam, R, t, textures, ss=2, lo=LO, hi=HI, tile=TILE):
+    """BGR uint8 frame of camera `cam` with cam_from_world (R, t), inside
+    the box lo..hi (m) whose faces are tiled with `textures`, `tile` (m) a
+    tile; its top face (+y) is sky."""
+    LO, HI, TILE = np.asarray(lo, float), np.asarray(hi, float), np.asarray(tile, float)
     import cv2
     u, v = np.meshgrid((np.arange(cam.width * ss) + 0.5) / ss, (np.arange(cam.height * ss) + 0.5) / ss)
     d = cam_rays(cam, np.column_stack([u.ravel(), v.ravel()])) @ R
@@ -99,20 +102,31 @@ def poses(n, seed=0):
     return out
 
 
-def main(out, frames=302, real=REAL):
-    """Render the proxy into `out`; returns (model folder, images folder)."""
+def main(out, frames=302, real=REAL, size=(W, H), ss=2):
+    """Render the proxy (`size` pixels, the field of view kept; `ss` x `ss`
+    rays a pixel) into `out`; returns (model folder, images folder)."""
     import cv2
     out = Path(out)
-    textures = photos(real)
+    w, h = size
+    textures = photos(real, width=max(1536, min(3 * w, 3072)))
     if not textures:
         raise SystemExit(f"no photographs under {real}")
-    cam = synthetic.camera("PINHOLE", W, H, [F, F, W / 2, H / 2])
+    f = F * w / W
+    cam = synthetic.camera("PINHOLE", w, h, [f, f, w / 2, h / 2])
+    return write_scene(out, cam, poses(frames), [f"frame_{k:05d}.jpg" for k in range(frames)],
+                       lambda R, t: render(cam, R, t, textures, ss), [cv2.IMWRITE_JPEG_QUALITY, 92])
+
+
+def write_scene(out, cam, poses, names, frame, params=()):
+    """`frame(R, t)` (a BGR uint8 image) of each pose written to
+    out/images/NAME, and the COLMAP text model of the camera and poses to
+    out/sparse; returns (model folder, images folder)."""
+    import cv2
+    out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
-    ps = poses(frames)
-    names = [f"frame_{k:05d}.jpg" for k in range(frames)]
-    for (R, t), name in zip(ps, names):
-        cv2.imwrite(str(out / "images" / name), render(cam, R, t, textures), [cv2.IMWRITE_JPEG_QUALITY, 92])
-    synthetic.write_text_model(out / "sparse", cam, ps, names)
+    for (R, t), name in zip(poses, names):
+        cv2.imwrite(str(out / "images" / name), frame(R, t), list(params))
+    synthetic.write_text_model(out / "sparse", cam, poses, names)
     return out / "sparse", out / "images"
 
 
@@ -120,5 +134,7 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out")
     ap.add_argument("--frames", type=int, default=302)
+    ap.add_argument("--size", default=f"{W}x{H}", help="WIDTHxHEIGHT (default %(default)s)")
+    ap.add_argument("--rays", type=int, default=2, help="rays a pixel along each axis (default %(default)s)")
     a = ap.parse_args()
-    main(a.out, a.frames)
+    main(a.out, a.frames, size=tuple(int(v) for v in a.size.split("x")), ss=a.rays)

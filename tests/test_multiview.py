@@ -79,14 +79,15 @@ def test_third_view_confirmation_is_a_triangle_of_matches():
     n_kp = [30, 25, 40, 20]
     off = np.concatenate([[0], np.cumsum(n_kp)])
     image_of = np.repeat(np.arange(4), n_kp)
-    a, b = [], []
+    matches = []
     for i in range(4):
         for j in range(i + 1, 4):
             k = rng.integers(10, 30)
-            a += list(off[i] + rng.integers(0, n_kp[i], k))
-            b += list(off[j] + rng.integers(0, n_kp[j], k))
-    a, b = np.array(a), np.array(b)
-    got = third_view_confirmed(n_kp, a, b)
+            matches.append((i, rng.integers(0, n_kp[i], k).astype(np.int32), j,
+                            rng.integers(0, n_kp[j], k).astype(np.int32)))
+    a = np.concatenate([off[m[0]] + m[1] for m in matches])
+    b = np.concatenate([off[m[2]] + m[3] for m in matches])
+    got = third_view_confirmed(n_kp, matches)
     nbr = {}
     for u, v in zip(a, b):
         nbr.setdefault(u, set()).add(v)
@@ -167,3 +168,22 @@ def test_view_overlap_fused_projection_is_numpy_s(model, params):
     got = _seen_by(cam, R, t, samples, 7)
     assert 0.1 < want.mean() < 0.9
     np.testing.assert_allclose(got, want, atol=1.5 / 500)   # a sample on the border may fall either way
+
+
+def test_flat_matches_are_global_int32_ids_and_float32_costs():
+    # 13 bytes a match: a 300-frame 1080p video's tracks join 38 M of them
+    from angtri.multiview import flat_matches
+    rng = np.random.default_rng(8)
+    n_kp = [30, 0, 25, 40]
+    matches = [(0, rng.integers(0, 30, 12), 2, rng.integers(0, 25, 12), rng.uniform(0, 0.01, 12)),
+               (2, rng.integers(0, 25, 7), 3, rng.integers(0, 40, 7), rng.uniform(0, 0.01, 7), rng.random(7) < 0.5)]
+    a, b, cost, ver = flat_matches(n_kp, matches)
+    assert a.dtype == b.dtype == np.int32 and cost.dtype == np.float32 and ver.dtype == bool
+    want_a = np.concatenate([matches[0][1], 30 + matches[1][1]])     # offsets 0, 30, 30, 55
+    want_b = np.concatenate([30 + matches[0][3], 55 + matches[1][3]])
+    np.testing.assert_array_equal(a, want_a)
+    np.testing.assert_array_equal(b, want_b)
+    np.testing.assert_array_equal(cost, np.concatenate([matches[0][4], matches[1][4]]).astype(np.float32))
+    np.testing.assert_array_equal(ver, np.r_[np.ones(12, bool), matches[1][5]])
+    with pytest.raises(ValueError, match="int32"):
+        flat_matches([2**30, 2**30], matches[:1])

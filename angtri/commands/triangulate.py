@@ -142,11 +142,15 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
             checkpoint(cancelled)
             # a match joins tracks where a third image's keypoint confirms it, or
             # where it passes every stage of the matcher (the last ones needed
-            # only for what is not confirmed)
+            # only for what is not confirmed). Where the match graph outweighs a
+            # worker's cache, the idle workers go while it is built (a 300-frame
+            # 1080p video: 38 M matches, 380 MB; two workers held 870 MB) and
+            # start again for the verification (about a second)
             t0 = time.perf_counter()
-            a, b, _, _ = multiview.flat_matches(n_kp, found)
-            third = multiview.third_view_confirmed(n_kp, a, b)
-            del a, b   # made again below: 25 bytes a match not held through the verification
+            graph = 8 * sum(len(m[1]) for m in found) + 8 * sum(n_kp)   # third_view_confirmed's lists
+            if graph > _pool.WORKER_CACHE:
+                pool.close()   # idle, they would hold their caches while it is built; verify starts them again
+            third = multiview.third_view_confirmed(n_kp, found)
             multiview.verify_pairs(scene, found, third, pool, ms, method=method, max_error=max_error,
                                    min_parallax=min_parallax, progress=progress, cancelled=cancelled)
             timing["verify"] = time.perf_counter() - t0
@@ -154,22 +158,31 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
         t0 = time.perf_counter()
         with_kp = scene.with_keypoints([fs.get(name).xy for name in scene.names])
         # the verified flags as verify_pairs left them (the matches are as they were)
-        a, b, cost, ver = multiview.flat_matches(n_kp, found)
-        ok = np.flatnonzero(ver | third)
-        stages["third_view_confirmed"] = int(third.sum())
-        ok = ok[multiview.join_order(cost[ok], ver[ok])]   # sorted once for every round
-        joins = (a[ok], b[ok], cost[ok], ver[ok])
-        del found, a, b, cost, ver, ok, third   # the pairs' matches, not needed from here on
+        joins = list(multiview.flat_matches(n_kp, found))
+        del found   # the pairs' matches, not needed from here on
         ms.close()
+        _pool.give_back_memory()   # their arrays, each under glibc's mmap threshold
+        stages["third_view_confirmed"] = int(third.sum())
+        keep = joins[3] | third
+        del third
+        for k in range(4):   # one array at a time: 13 bytes a match
+            joins[k] = joins[k][keep]
+        del keep
+        order = multiview.join_order(joins[2], joins[3])   # sorted once for every round: 8 bytes a match
+        for k in range(4):
+            joins[k] = joins[k][order]
+        del order   # `joins` is emptied by the rounds, which keep only what is free
         timing["tracks"] = time.perf_counter() - t0
         track_options = dict(method=method, max_error=max_error, min_parallax=min_parallax, max_pairs=max_pairs,
                              refine=refine, max_reproj_error=max_reproj_error, min_track_length=min_track_length,
                              outlier_ratio=OUTLIER_RATIO if max_reproj_error is not None else None)
         rounds = _points_in_rounds(with_kp, n_kp, joins, progress, cancelled, timing, **track_options)
-        del joins   # 25 bytes a match, 165 MB for a 302-frame video's
+        _pool.give_back_memory()
         built, tr = _extended(with_kp, rounds, pair_rows, fs, progress, cancelled, timing,
                               radius_px=epipolar_px, **track_options)
         refused = rounds["refused"]
+        del rounds
+        _pool.give_back_memory()
     T = built.num_points
     if not tr.kept.any():
         raise ModelError(f"no point survived: {sum(n_kp)} keypoints, {stages.get('depth_support', stages.get('mutual', 0))} "
@@ -232,22 +245,28 @@ def _points_in_rounds(scene, n_kp, matches, progress, cancelled, timing, **optio
     """Tracks from the matches, retriangulated (`retriangulate_tracks`), in
     rounds: a wrong match that joined two points' tracks leaves one of them
     as outliers, and their keypoints' matches make tracks again in the next
-    round. matches: flat (a, b, cost, verified), in `multiview.join_order`
-    (sorted once; each round's subset stays in order). Returns what
+    round. matches: the list [a, b, cost, verified] of flat matches
+    (`multiview.flat_matches`) in `multiview.join_order` (sorted once; each
+    round's subset stays in order), emptied here: each round keeps only the
+    matches whose keypoints are both still free (13 bytes a match, 38 M of
+    them for a 300-frame 1080p video), and lets go of the rest. Returns what
     `_extended` takes: {parts: each round's scene of tracks, results: their
     TrackResults, refused: joins refused, verified_pairs,
     unverified_points (`_two_views_verified`), used: the keypoints (global
     ids) the kept points took}."""
     a, b, cost, ver = matches
+    matches.clear()
     used = np.zeros(int(np.sum(n_kp)), bool)
     parts, results, refused, verified_pairs, unverified_points = [], [], 0, [], []
     for rnd in range(ROUNDS):
         free = ~used[a] & ~used[b]
         if not free.any():
             break
+        if not free.all():   # a keypoint once used stays used: the others' matches are gone for good
+            a, b, cost, ver = a[free], b[free], cost[free], ver[free]
+        del free
         t0 = time.perf_counter()
-        ptr, img, kp, r, verified = multiview.build_tracks(n_kp, (a[free], b[free], cost[free], ver[free]),
-                                                           ordered=True)
+        ptr, img, kp, r, verified = multiview.build_tracks(n_kp, (a, b, cost, ver), ordered=True)
         refused += r
         verified_pairs.append(verified)
         T = len(ptr) - 1
@@ -256,7 +275,14 @@ def _points_in_rounds(scene, n_kp, matches, progress, cancelled, timing, **optio
         built = _with_tracks(scene, ptr, img, kp)
         timing["tracks"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        tr = retriangulate_tracks(built, track_rays(built), progress=progress, cancelled=cancelled, **options)
+        last = rnd == ROUNDS - 1
+        with _set_aside([a, b, cost, ver], back=not last) as held:   # on disk while the tracks are triangulated
+            del a, b, cost, ver
+            tr = retriangulate_tracks(built, _rays(built, options), progress=progress, cancelled=cancelled,
+                                      **options)
+            _pool.give_back_memory()   # what its many temporary arrays left in the heap
+        if not last:
+            a, b, cost, ver = held
         unverified_points.append(_two_views_verified(built, tr, np.concatenate(verified_pairs)))
         timing["triangulate"] = timing.get("triangulate", 0.0) + time.perf_counter() - t0
         used[(built.kp_ptr[built.track_image] + built.track_kp)[tr.inlier]] = True
@@ -268,50 +294,87 @@ def _points_in_rounds(scene, n_kp, matches, progress, cancelled, timing, **optio
                 unverified_points=unverified_points, used=used)
 
 
+@contextmanager
+def _set_aside(arrays, back=True):
+    """Hold `arrays` (a list, emptied) in an anonymous temporary file for the
+    duration of the block, not in memory (the tracks' joins, 13 bytes a
+    match, while the tracks are triangulated); with `back`, the list is
+    filled again, read back, on leaving it (else they are just let go). The
+    file is gone once closed, even if the process dies."""
+    n = len(arrays)
+    if not back:
+        arrays.clear()
+        yield arrays
+        return
+    with tempfile.TemporaryFile(prefix="angtri-") as f:
+        for x in arrays:
+            np.save(f, x, allow_pickle=False)
+        arrays.clear()
+        yield arrays
+        f.seek(0)
+        arrays.extend(np.load(f, allow_pickle=False) for _ in range(n))
+
+
 def _extended(scene, rounds, pairs, features, progress, cancelled, timing, radius_px, **options):
     """Each point of `_points_in_rounds` (and each two-view point that
     lacked a verified match) looks for its keypoint in the images paired
     with its own (`multiview.extend_tracks`), and those tracks are
     retriangulated again. Returns (the scene with every track, their
     TrackResult)."""
-    parts, verified_pairs, used = rounds["parts"], rounds["verified_pairs"], rounds["used"]
-    built, tr = _joined(scene, parts), concat(rounds["results"])
-    unverified_points = rounds["unverified_points"]
+    verified_pairs, used = rounds["verified_pairs"], rounds["used"]
+    built, tr = _joined(scene, rounds.pop("parts")), concat(rounds.pop("results"))   # one copy held, not two
+    unverified_points = rounds.pop("unverified_points")
     X = np.where(np.isnan(tr.points), np.concatenate(unverified_points), tr.points)
+    del unverified_points
     # the kept points, and the two-view ones without a verified match whose
     # keypoints no kept point (nor an earlier such one) has taken
     targets = np.isfinite(X).all(1)
     rows = targets[built.track_of] & (tr.inlier | ~tr.kept[built.track_of])   # their inliers
     gid = built.kp_ptr[built.track_image] + built.track_kp
-    taken = np.zeros(len(used), np.int64)
-    taken[gid[tr.inlier]] = 1
+    taken = np.zeros(len(used), bool)
+    taken[gid[tr.inlier]] = True
     for k in np.flatnonzero(targets & ~tr.kept):
         g = gid[built.track_ptr[k]:built.track_ptr[k + 1]]
         if taken[g].any():
             targets[k] = False
         else:
-            taken[g] = 1
+            taken[g] = True
+    del taken
     rows &= targets[built.track_of]
     if targets.any():
         t0 = time.perf_counter()
         used[gid[rows]] = True
         base = built.subset_tracks(targets, rows)
+        rest = ~targets   # the other tracks as they are; the whole rounds' copies go before the extension
+        tr_rest, built_rest = subset(tr, built, rest), built.subset_tracks(rest)
+        del tr, built, gid, rows
         add_t, add_i, add_k = multiview.extend_tracks(base, X[targets], np.arange(base.num_points), pairs,
                                                       features, used, radius_px, cancelled)
+        _pool.give_back_memory()   # the descriptors read for it
         track = np.concatenate([base.track_of, add_t])
         order = np.lexsort((np.concatenate([base.track_image, add_i]), track))
         ext = _with_tracks(scene, csr(np.bincount(track, minlength=base.num_points)),
                            np.concatenate([base.track_image, add_i])[order], np.concatenate([base.track_kp, add_k])[order])
+        del base, track, order, add_t, add_i, add_k
         timing["extend"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        tr_ext = retriangulate_tracks(ext, track_rays(ext), progress=progress, cancelled=cancelled, **options)
+        tr_ext = retriangulate_tracks(ext, _rays(ext, options), progress=progress, cancelled=cancelled, **options)
         _two_views_verified(ext, tr_ext, np.concatenate(verified_pairs))
         timing["triangulate"] += time.perf_counter() - t0
-        rest = ~targets
-        built = _joined(scene, [ext, built.subset_tracks(rest)])
-        tr = concat([tr_ext, subset(tr, _joined(scene, parts), rest)])
+        _pool.give_back_memory()
+        tr, built = concat([tr_ext, tr_rest]), _joined(scene, [ext, built_rest])
+        del tr_ext, tr_rest, ext, built_rest
     timing.update({f"triangulate.{k}": v for k, v in tr.timing_s.items()})
     return built, tr
+
+
+def _rays(scene, options):
+    """`cameras.track_rays` of `scene`'s tracks, less the camera-frame rays
+    that only refine="reprojection" reads (24 bytes an observation)."""
+    rays = track_rays(scene)
+    if refine_mode(options.get("refine", "angular")) != "reprojection":
+        rays.rays = None
+    return rays
 
 
 def _with_tracks(scene, ptr, img, kp):

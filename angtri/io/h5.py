@@ -137,12 +137,13 @@ class MatchStore(_Store):
 
     def get(self, pair):
         """(i0, i1, error, verified, stages) of a pair's matches: keypoint
-        indices, angular errors, whether each passed every stage of the
+        indices (int32), angular errors (float32, as `multiview.flat_matches`
+        keeps them), whether each passed every stage of the
         matcher, the matches left after each stage."""
         g = self.file[pair_key(*pair)]
         m = g["matches0"][()]
         i0 = np.flatnonzero(m >= 0).astype(np.int32)
-        return (i0, m[i0], -g["matching_scores0"][()][i0], g["verified0"][()][i0],
+        return (i0, m[i0], (-g["matching_scores0"][()][i0]).astype(np.float32), g["verified0"][()][i0],
                 json.loads(g.attrs["stages"]))
 
     def stages(self, pair):
@@ -183,7 +184,7 @@ class MatchMemory:
         order = np.argsort(i0, kind="stable")   # and in its order: by keypoint of image 0
         k = len(i0)
         self.pairs[tuple(pair)] = [i0[order], np.asarray(i1, np.int32)[order],
-                                   np.asarray(error, np.float64)[order],
+                                   np.asarray(error, np.float32)[order],   # as `multiview.flat_matches` keeps it
                                    (np.ones(k, bool) if verified is None else np.asarray(verified, bool))[order],
                                    dict(stages or {}),
                                    (np.zeros(k, bool) if pending is None else np.asarray(pending, bool))[order]]

@@ -207,6 +207,14 @@ def test_worker_processes_give_the_same_model(monkeypatch):
     np.testing.assert_array_equal(here.scene.xyz, there.scene.xyz)
     assert here.stages == there.stages and there.options["workers"] == 2
     assert pools == [1, 2], pools   # features on one worker (its threads), pairs on two
+    # where the match graph outweighs the idle workers' caches they go while it
+    # is built, and the verification starts them again: the same model
+    monkeypatch.setattr(_pool, "WORKER_CACHE", 0)
+    pools.clear()
+    again = triangulate.compute(scene, fx / "images", workers=2)
+    np.testing.assert_array_equal(here.scene.xyz, again.scene.xyz)
+    assert here.stages == again.stages
+    assert pools == [1, 2, 2], pools
 
 
 def test_cache_reused_gives_the_same_model(tmp_path):

@@ -23,6 +23,8 @@ def test_match_memory_answers_as_the_file(tmp_path):
         got_f, got_m = file.get(pair), memory.get(pair)
         for a, b in zip(got_f[:4], got_m[:4]):
             np.testing.assert_array_equal(a, b)
+            assert a.dtype == b.dtype
+        assert got_m[0].dtype == np.int32 and got_m[2].dtype == np.float32   # 13 bytes a match
         assert got_f[4] == got_m[4] and file.stages(pair) == memory.stages(pair)
         np.testing.assert_array_equal(file.pending(pair), memory.pending(pair))
     pair = ("a/x.jpg", "b.jpg")
