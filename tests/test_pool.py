@@ -140,7 +140,6 @@ def test_give_back_memory_returns_the_heaps_free_pages():
         from angtri import _pool
         def rss():
             return int(open("/proc/self/statm").read().split()[1]) * 4096 / 2**20
-        kept = []
         arrays = [np.ones(8000) for _ in range(4000)]   # 64 kB each, 250 MB: on the heap
         kept = arrays[::16]
         del arrays
