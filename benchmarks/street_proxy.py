@@ -5,8 +5,10 @@ College, Lund door, Fountain-P11; 5 x 3.6 m a tile), sky above; the camera
 sways and turns as a hand-held one does. Rendered by ray casting
 (2 x 2 rays a pixel), so the poses are exact.
 
-For the benchmarks only (`bench_triangulate.py --street`): the scored
-captures include a 302-frame 480x270 street video that ../shared lacks.
+For the benchmarks only (`bench_triangulate.py --proxy street`, and
+`--proxy street1080` at 1920x1080): the scored captures include a 302-frame
+480x270 street video that ../shared lacks, and the acceptance asks for 300
+frames of 1920x1080 in 2 GB.
 
 Run: python benchmarks/street_proxy.py OUT [--frames 302] [--size 1920x1080 --rays 1]
 (writes OUT/images/*.jpg and the COLMAP text model OUT/sparse)."""
@@ -106,7 +108,6 @@ def main(out, frames=302, real=REAL, size=(W, H), ss=2):
     """Render the proxy (`size` pixels, the field of view kept; `ss` x `ss`
     rays a pixel) into `out`; returns (model folder, images folder)."""
     import cv2
-    out = Path(out)
     w, h = size
     textures = photos(real, width=max(1536, min(3 * w, 3072)))
     if not textures:
