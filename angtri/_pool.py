@@ -32,22 +32,6 @@ WORKER_ROWS = 48            # in flight (an image and its partners: 21 in a vide
 _context = None            # in a worker: (scene, ImageCache)
 
 
-def give_back_memory():
-    """Return the C heap's free pages to the system where the C library is
-    glibc (malloc_trim(3); a no-op elsewhere). glibc keeps what arrays under
-    its mmap threshold (which grows to 32 MB as larger ones are freed)
-    leave behind for reuse, counted in the process's memory until then: 0.8
-    GB once a 300-frame 1080p video's per-pair matches were let go. Nothing
-    else changes (no setting of the allocator's)."""
-    import ctypes
-    try:
-        trim = ctypes.CDLL(None).malloc_trim
-    except (AttributeError, OSError):
-        return
-    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
-    trim(0)
-
-
 def _start(scene, paths, features_path):
     global _context
     import cv2
@@ -171,14 +155,5 @@ def _ready():
     return True
 
 
-TRIM_EVERY = 16   # chunks a worker runs between two `give_back_memory` (a few ms each)
-_chunks_run = 0
-
-
 def _run_chunk(fn, items):
-    global _chunks_run
-    out = [fn(_context, item) for item in items]
-    _chunks_run += 1
-    if _chunks_run % TRIM_EVERY == 0:   # the pairs' temporary arrays, under glibc's mmap threshold
-        give_back_memory()
-    return out
+    return [fn(_context, item) for item in items]

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit, prange
 
-from . import _pool, matching
+from . import matching
 from .cameras import _closed_form, _closed_pixel, cam_rays, project
 from .control import Stage
 from .io.colmap import ModelError
@@ -317,8 +317,6 @@ def extend_tracks(scene, X, tracks, pairs, features, used, radius_px, cancelled=
     near = np.zeros(scene.num_points, bool)
     for j in range(I):
         checkpoint(cancelled)
-        if j % 32 == 31:   # each image's descriptors and candidates, under glibc's mmap threshold
-            _pool.give_back_memory()
         near[:] = False   # the tracks seen in a partner of j, not in j
         for p in partners[j]:
             if p in in_image:
@@ -475,6 +473,7 @@ def extract(scene, images: ImageCache, store, *, features="sift", max_features=N
     `matching.keypoint_budget` of its size, the others' 8192). Returns the
     number of keypoints per row."""
     from functools import partial
+    from . import _pool
     largest = max(matching.sift_bytes(c.width, c.height, UPSAMPLE_MAX) for c in scene.cameras.values())
     threads = int(max(1, min(max(workers, 2), FEATURE_MEMORY // largest)))
     fn = partial(_detect_rows, threads=threads, features=features, max_features=max_features)
@@ -525,12 +524,12 @@ def match_pairs(scene, pairs, workers, store, *, method, max_error, min_parallax
     stage.done = len(pairs) - len(todo)
     for pair, out in zip(todo, workers.map(fn, todo, stage)):
         store.put((scene.names[pair[0]], scene.names[pair[1]]), *out)
+    store.flush()
     found = []
     for a, b in pairs:   # as the store holds them (by keypoint of image 0), one copy
         i0, i1, err, verified = store.get((scene.names[a], scene.names[b]))[:4]
         if len(i0):
             found.append((a, i0, b, i1, err, verified))
-    store.flush()
     return found
 
 

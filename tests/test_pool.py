@@ -3,7 +3,6 @@ Ctrl-C (the parent's handlers and mask are left as they were), stop when the
 work is cancelled; a script without the `__main__` guard gets one clear
 error."""
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -130,24 +129,3 @@ def test_results_are_let_go_once_taken(images):
         assert gone() is None
         assert [int(a[0]) for a in results] == list(range(4, 12))
 
-
-@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="malloc_trim is glibc's")
-def test_give_back_memory_returns_the_heaps_free_pages():
-    # glibc keeps what arrays under its mmap threshold leave behind: 0.8 GB
-    # once a 1080p video's per-pair matches were let go
-    code = """if True:
-        import numpy as np
-        from angtri import _pool
-        def rss():
-            return int(open("/proc/self/statm").read().split()[1]) * 4096 / 2**20
-        arrays = [np.ones(8000) for _ in range(4000)]   # 64 kB each, 250 MB: on the heap
-        kept = arrays[::16]
-        del arrays
-        before = rss()
-        _pool.give_back_memory()
-        print(before, rss(), sum(a.sum() for a in kept))
-    """
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    before, after, total = map(float, out)
-    assert total == 250 * 8000
-    assert before - after > 150, (before, after)   # of the 234 MB freed

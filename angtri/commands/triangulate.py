@@ -161,7 +161,6 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
         joins = list(multiview.flat_matches(n_kp, found))
         del found   # the pairs' matches, not needed from here on
         ms.close()
-        _pool.give_back_memory()   # their arrays, each under glibc's mmap threshold
         stages["third_view_confirmed"] = int(third.sum())
         keep = joins[3] | third
         del third
@@ -177,12 +176,10 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
                              refine=refine, max_reproj_error=max_reproj_error, min_track_length=min_track_length,
                              outlier_ratio=OUTLIER_RATIO if max_reproj_error is not None else None)
         rounds = _points_in_rounds(with_kp, n_kp, joins, progress, cancelled, timing, **track_options)
-        _pool.give_back_memory()
         built, tr = _extended(with_kp, rounds, pair_rows, fs, progress, cancelled, timing,
                               radius_px=epipolar_px, **track_options)
         refused = rounds["refused"]
         del rounds
-        _pool.give_back_memory()
     T = built.num_points
     if not tr.kept.any():
         raise ModelError(f"no point survived: {sum(n_kp)} keypoints, {stages.get('depth_support', stages.get('mutual', 0))} "
@@ -280,7 +277,6 @@ def _points_in_rounds(scene, n_kp, matches, progress, cancelled, timing, **optio
             del a, b, cost, ver
             tr = retriangulate_tracks(built, _rays(built, options), progress=progress, cancelled=cancelled,
                                       **options)
-            _pool.give_back_memory()   # what its many temporary arrays left in the heap
         if not last:
             a, b, cost, ver = held
         unverified_points.append(_two_views_verified(built, tr, np.concatenate(verified_pairs)))
@@ -350,7 +346,6 @@ def _extended(scene, rounds, pairs, features, progress, cancelled, timing, radiu
         del tr, built, gid, rows
         add_t, add_i, add_k = multiview.extend_tracks(base, X[targets], np.arange(base.num_points), pairs,
                                                       features, used, radius_px, cancelled)
-        _pool.give_back_memory()   # the descriptors read for it
         track = np.concatenate([base.track_of, add_t])
         order = np.lexsort((np.concatenate([base.track_image, add_i]), track))
         ext = _with_tracks(scene, csr(np.bincount(track, minlength=base.num_points)),
@@ -361,7 +356,6 @@ def _extended(scene, rounds, pairs, features, progress, cancelled, timing, radiu
         tr_ext = retriangulate_tracks(ext, _rays(ext, options), progress=progress, cancelled=cancelled, **options)
         _two_views_verified(ext, tr_ext, np.concatenate(verified_pairs))
         timing["triangulate"] += time.perf_counter() - t0
-        _pool.give_back_memory()
         tr, built = concat([tr_ext, tr_rest]), _joined(scene, [ext, built_rest])
         del tr_ext, tr_rest, ext, built_rest
     timing.update({f"triangulate.{k}": v for k, v in tr.timing_s.items()})

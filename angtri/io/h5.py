@@ -173,8 +173,25 @@ class MatchMemory:
     kept (no cache folder): the same answers without the file (writing
     one group of four datasets per pair took 3 ms a pair)."""
 
+    BLOCK = 4 * 2**20   # matches gathered into one block of arrays (56 MB)
+
     def __init__(self):
         self.pairs = {}
+        self._loose, self._loose_n = [], 0   # entries still in arrays of their own
+
+    def _gather(self):
+        """The loose entries' arrays as views into one block each: a block is
+        above glibc's mmap threshold, so it goes back to the system when the
+        matches are let go, where a pair's own small arrays left their memory
+        in the heap, free but counted (0.8 GB at 38 M matches)."""
+        for f in (0, 1, 2, 3, 5):
+            block = np.concatenate([e[f] for e in self._loose])
+            k = 0
+            for e in self._loose:
+                n = len(e[0])
+                e[f] = block[k:k + n]
+                k += n
+        self._loose, self._loose_n = [], 0
 
     def __contains__(self, pair):
         return tuple(pair) in self.pairs
@@ -188,6 +205,10 @@ class MatchMemory:
                                    (np.ones(k, bool) if verified is None else np.asarray(verified, bool))[order],
                                    dict(stages or {}),
                                    (np.zeros(k, bool) if pending is None else np.asarray(pending, bool))[order]]
+        self._loose.append(self.pairs[tuple(pair)])
+        self._loose_n += k
+        if self._loose_n >= self.BLOCK:
+            self._gather()
 
     def get(self, pair):
         i0, i1, err, ver, st, _ = self.pairs[tuple(pair)]
@@ -201,15 +222,17 @@ class MatchMemory:
 
     def set_verified(self, pair, verified, stages):
         entry = self.pairs[tuple(pair)]
-        entry[3] = np.asarray(verified, bool)
-        entry[5] = np.zeros(len(entry[0]), bool)
+        entry[3][:] = np.asarray(verified, bool)   # in place: no small arrays of its own again
+        entry[5][:] = False
         entry[4] = {**entry[4], **stages}
 
     def flush(self):
-        pass
+        if self._loose:
+            self._gather()
 
     def close(self):
         self.pairs.clear()   # as a closed file: the matches are gone
+        self._loose, self._loose_n = [], 0
 
     def __enter__(self):
         return self

@@ -14,6 +14,7 @@ def _matches(rng, n0=50, k=20):
 def test_match_memory_answers_as_the_file(tmp_path):
     rng = np.random.default_rng(3)
     file, memory = h5.MatchStore(tmp_path / "matches.h5", {"x": 1}), h5.MatchMemory()
+    memory.BLOCK = 15   # gathered into blocks after the first pair (4 M matches a block in a run)
     pairs = {("a/x.jpg", "b.jpg"): _matches(rng), ("b.jpg", "c.jpg"): _matches(rng, 30, 0)}
     for store in (file, memory):
         for pair, (n0, i0, i1, err, ver, pend) in pairs.items():
@@ -25,6 +26,7 @@ def test_match_memory_answers_as_the_file(tmp_path):
             np.testing.assert_array_equal(a, b)
             assert a.dtype == b.dtype
         assert got_m[0].dtype == np.int32 and got_m[2].dtype == np.float32   # 13 bytes a match
+        assert len(got_m[0]) == 0 or got_m[0].base is not None   # a view into its block
         assert got_f[4] == got_m[4] and file.stages(pair) == memory.stages(pair)
         np.testing.assert_array_equal(file.pending(pair), memory.pending(pair))
     pair = ("a/x.jpg", "b.jpg")
