@@ -14,7 +14,8 @@ resized; --proxy: also a rendered stand-in for a scored capture that
 ../shared lacks (`PROXIES`): the street video at 480x270 or 1920x1080
 (`street_proxy.py`, the peer matching sequentially), the lab rig at
 1600x1200 or 640x480 (`rig_proxy.py`), the weakly textured object on a
-ring (`ring_proxy.py`); --street is --proxy street)."""
+ring (`ring_proxy.py`), the DSLR museum object at 3648x3648
+(`museum_proxy.py`); --street is --proxy street)."""
 import argparse
 import os
 import subprocess
@@ -30,6 +31,7 @@ import pycolmap
 from angtri import datasets
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import museum_proxy  # noqa: E402
 import rig_proxy  # noqa: E402
 import ring_proxy  # noqa: E402
 import street_proxy  # noqa: E402
@@ -122,6 +124,7 @@ PROXIES = {   # name: (what, how it is rendered, whether it is a video: the peer
     "rig640": ("rig proxy (47 images 640x480)",
                lambda out: rig_proxy.main(out, real=REAL, size=(640, 480), images=47), False),
     "ring": ("ring proxy (47 images 640x480, weak texture)", lambda out: ring_proxy.main(out, real=REAL), False),
+    "museum": ("museum proxy (119 images 3648x3648)", lambda out: museum_proxy.main(out, real=REAL), False),
 }
 
 
@@ -153,7 +156,7 @@ def main():
                     "the video's peer then matches sequentially, 20 frames ahead")
     ap.add_argument("--proxy", action="append", choices=sorted(PROXIES), default=[],
                     help="also this rendered stand-in for a scored capture ../shared lacks "
-                         "(street_proxy.py, rig_proxy.py, ring_proxy.py)")
+                         "(street_proxy.py, rig_proxy.py, ring_proxy.py, museum_proxy.py)")
     ap.add_argument("--street", action="append_const", dest="proxy", const="street", help="--proxy street")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:

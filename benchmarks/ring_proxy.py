@@ -35,36 +35,53 @@ def boxes():
     return [(np.array(a), np.array(b)) for a, b in out]
 
 
-def render(cam, R, t, textures, ss=2, contrast=0.6, blur=0.8):
+def render(cam, R, t, textures, ss=2, contrast=0.6, blur=0.8, chunk=1 << 21):
     """BGR uint8 frame of camera `cam` with cam_from_world (R, t): the
     photographs at `contrast` of theirs, the frame blurred by a Gaussian of
-    `blur` px (the optics)."""
+    `blur` px (the optics). Cast `chunk` rays at a time, only those that
+    meet the temple's bounding box against its parts."""
     import cv2
-    u, v = np.meshgrid((np.arange(cam.width * ss) + 0.5) / ss, (np.arange(cam.height * ss) + 0.5) / ss)
-    d = cam_rays(cam, np.column_stack([u.ravel(), v.ravel()])) @ R
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
     c = -R.T @ t
-    dd = np.where(np.abs(d) < 1e-12, 1e-12, d)
-    best = np.full(len(d), np.inf)
-    which, axis = np.full(len(d), -1), np.zeros(len(d), int)
-    for k, (lo, hi) in enumerate(boxes()):
-        a, b = (lo - c) / dd, (hi - c) / dd
-        near = np.minimum(a, b)
-        tn, tf = near.max(1), np.maximum(a, b).min(1)
-        hit = (tn <= tf) & (tn > 0) & (tn < best)
-        best[hit], which[hit], axis[hit] = tn[hit], k, near[hit].argmax(1)
-    out = np.full((len(d), 3), 12.0, np.float32)   # the black cloth
-    sel = which >= 0
-    p = c + best[sel, None] * d[sel]
-    ax = axis[sel]
-    normal = np.zeros((sel.sum(), 3))
-    normal[np.arange(len(ax)), ax] = -np.sign(d[sel][np.arange(len(ax)), ax])
+    parts = boxes()
+    lo_all, hi_all = np.min([lo for lo, _ in parts], 0), np.max([hi for _, hi in parts], 0)
+    n = cam.width * ss * cam.height * ss
+    out = np.full((n, 3), 12.0, np.float32)   # the black cloth
+    for s0 in range(0, n, chunk):
+        k = np.arange(s0, min(n, s0 + chunk))
+        u, v = (k % (cam.width * ss) + 0.5) / ss, (k // (cam.width * ss) + 0.5) / ss
+        d = cam_rays(cam, np.column_stack([u, v])) @ R
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        dd = np.where(np.abs(d) < 1e-12, 1e-12, d)
+        a, b = (lo_all - c) / dd, (hi_all - c) / dd
+        meet = (np.minimum(a, b).max(1) <= np.maximum(a, b).min(1)) & (np.maximum(a, b).min(1) > 0)
+        k, d, dd = k[meet], d[meet], dd[meet]
+        best = np.full(len(d), np.inf)
+        which, axis = np.full(len(d), -1), np.zeros(len(d), int)
+        for j, (lo, hi) in enumerate(parts):
+            a, b = (lo - c) / dd, (hi - c) / dd
+            near = np.minimum(a, b)
+            tn, tf = near.max(1), np.maximum(a, b).min(1)
+            hit = (tn <= tf) & (tn > 0) & (tn < best)
+            best[hit], which[hit], axis[hit] = tn[hit], j, near[hit].argmax(1)
+        sel = which >= 0
+        out[k[sel]] = _surface(c + best[sel, None] * d[sel], d[sel], axis[sel], which[sel], textures, contrast)
+    img = out.reshape(cam.height, ss, cam.width, ss, 3).mean(axis=(1, 3))
+    img = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    return cv2.GaussianBlur(img, (0, 0), blur) if blur > 0 else img
+
+
+def _surface(p, d, ax, which, textures, contrast):
+    """BGR float32 of the surface points p (world, m) seen along d, on the
+    faces normal to world axis ax of the parts `which`."""
+    import cv2
+    normal = np.zeros((len(p), 3))
+    normal[np.arange(len(ax)), ax] = -np.sign(d[np.arange(len(ax)), ax])
     shade = 0.35 + 0.65 * np.clip(normal @ LIGHT, 0, 1)
     # texture coordinates: the two world axes across the face, 5 cm a tile
     uu = np.where(ax == 0, p[:, 2], p[:, 0]) / 0.05
     vv = np.where(ax == 1, p[:, 2], p[:, 1]) / 0.05
     tex = np.zeros(len(ax), np.float32)
-    tile = (np.floor(uu).astype(int) * 7 + np.floor(vv).astype(int) * 3 + ax * 11 + which[sel] * 5) % len(textures)
+    tile = (np.floor(uu).astype(int) * 7 + np.floor(vv).astype(int) * 3 + ax * 11 + which * 5) % len(textures)
     for k in np.unique(tile):
         m = tile == k
         g = textures[k]
@@ -74,10 +91,7 @@ def render(cam, R, t, textures, ss=2, contrast=0.6, blur=0.8):
         pad = (-n) % cols
         mx, my = (np.append(q, np.zeros(pad, np.float32)).reshape(-1, cols) for q in (tx, ty))
         tex[m] = cv2.remap(g, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT).ravel()[:n]
-    out[sel] = ((200 + contrast * (tex - 128)) * shade)[:, None] * np.array([0.97, 1.0, 1.0])
-    img = out.reshape(cam.height, ss, cam.width, ss, 3).mean(axis=(1, 3))
-    img = np.clip(img + 0.5, 0, 255).astype(np.uint8)
-    return cv2.GaussianBlur(img, (0, 0), blur) if blur > 0 else img
+    return ((200 + contrast * (tex - 128)) * shade)[:, None] * np.array([0.97, 1.0, 1.0], np.float32)
 
 
 def poses(n=47, radius=0.42, elevation=30.0, seed=0):

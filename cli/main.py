@@ -86,7 +86,7 @@ def _method_options(p, error_of, angle_of):
                    help=f"min triangulation angle{angle_of}, degrees (default: 1.5, as COLMAP)")
 
 
-def _track_options(p):
+def _track_options(p, noise=False):
     p.add_argument("--max-pairs", type=_positive_int, default=10, metavar="N",
                    help="two-view hypotheses per track, widest parallax first (default: 10)")
     p.add_argument("--refine", choices=("angular", "reprojection", "none"), default="angular",
@@ -100,7 +100,10 @@ def _track_options(p):
     p.add_argument("--max-reproj-error", type=_pixels_or_off, default=4.0, metavar="PX",
                    help="drop observations whose reprojection error through their camera exceeds PX "
                    "after refinement, refine again, and drop points left with too few (default: 4, "
-                   "COLMAP's filter; 0: off)")
+                   "COLMAP's filter; 0: off)" + (
+                       "; also those over 3x their track's median error (and 1.5 px), and, once the "
+                       "tracks are final, over 3x their image's median error but for each track's "
+                       "two best (each image's noise: its points stay)" if noise else ""))
 
 
 def _matcher_options(p):
@@ -190,7 +193,7 @@ def build_parser():
     _method_options(m, "an observation", " of a pair")
     m.add_argument("--min-track-length", type=_positive_int, default=2, metavar="N",
                    help="observations a point needs (default: 2: two-view tracks are kept)")
-    _track_options(m)
+    _track_options(m, noise=True)
     _matcher_options(m)
     m.set_defaults(func=_triangulate)
 

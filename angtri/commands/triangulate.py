@@ -218,6 +218,9 @@ ROUNDS = 3   # tracks built again from the matches of the keypoints no point too
 # Tracks built from matches may hold another point's keypoint (a wrong match
 # within the epipolar band): an observation more than this many times its
 # track's median error is dropped (`retriangulate_tracks`' outlier_ratio).
+# And once the tracks are final (`_extended`), one more than this many times
+# its image's median error, but for its track's two best (noise_ratio): each
+# image's weakest keypoints leave the model, their points stay.
 OUTLIER_RATIO = 3.0
 
 
@@ -353,7 +356,8 @@ def _extended(scene, rounds, pairs, features, progress, cancelled, timing, radiu
         del base, track, order, add_t, add_i, add_k
         timing["extend"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        tr_ext = retriangulate_tracks(ext, _rays(ext, options), progress=progress, cancelled=cancelled, **options)
+        tr_ext = retriangulate_tracks(ext, _rays(ext, options), progress=progress, cancelled=cancelled,
+                                      noise_ratio=options["outlier_ratio"], **options)
         _two_views_verified(ext, tr_ext, np.concatenate(verified_pairs))
         timing["triangulate"] += time.perf_counter() - t0
         tr, built = concat([tr_ext, tr_rest]), _joined(scene, [ext, built_rest])
@@ -392,7 +396,7 @@ def _two_views_verified(built, tr, verified):
     geometry across the views (every inlier within the discard rules and
     the pixel bound). Drops, in place, the kept two-view points whose match
     was a candidate only; returns their points (NaN for every other track)."""
-    two = tr.kept & (tr.n_inliers == 2)
+    two = tr.kept & (tr.n_confirmed == 2)   # (a third view the image's noise pruned still confirms)
     rows = np.flatnonzero(tr.inlier & two[built.track_of])   # two rows per such track, in track order
     g = np.sort((built.kp_ptr[built.track_image[rows]] + built.track_kp[rows]).reshape(-1, 2), axis=1)
     n = np.int64(len(built.kp_xy))
@@ -405,6 +409,7 @@ def _two_views_verified(built, tr, verified):
     tr.inlier &= tr.kept[built.track_of]
     tr.points[drop] = np.nan
     tr.n_inliers[drop] = 0
+    tr.n_confirmed[drop] = 0
     return X
 
 
@@ -457,7 +462,8 @@ def report_dict(result: Triangulated):
                    "by_length_kept": {int(v): int(c) for v, c in zip(*np.unique(lengths, return_counts=True))}},
         "counts": {"tracks": b.num_points, "kept": s.num_points, "discarded": report.discarded(tr.reasons),
                    "observations": s.num_observations,
-                   "observations_over_max_reproj_error": tr.dropped_reproj},
+                   "observations_over_max_reproj_error": tr.dropped_reproj,
+                   "observations_over_image_noise": tr.dropped_noise},
         "angular_error_deg": report.stats(tr.errors[tr.inlier], DEG),
         "reprojection_error_px": report.stats(result.reproj[tr.inlier]),
         "points_with_mean_error_over_2px": float(np.mean(s.error > 2)),

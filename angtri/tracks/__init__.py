@@ -25,6 +25,8 @@ REFINE_MODES = ("angular", "reprojection", "none")
 HYPOTHESES_PER_CHUNK = 2_000_000   # bounds the memory of the pairwise stage
 PIXEL_ROUNDS = 3                   # refinements after observations over the pixel bound are dropped
 OUTLIER_FLOOR_PX = 1.5             # `outlier_ratio` never drops an observation within this (pixels)
+                                   # for its track's median (its image's median has no floor)
+IMAGE_NOISE_MIN = 20               # inliers an image needs for its own median (else all images')
 
 # Track-level discard reasons beyond the two-view `Status` codes (report.REASONS names them).
 TOO_SHORT = -1        # fewer than two observations
@@ -53,11 +55,56 @@ def _track_errors(X, ptr, dirs, centres, out):
 
 
 @njit(parallel=True, cache=True)
-def _median_inlier(values, ptr, inlier, out):
-    """out[k]: the median of values over track k's inliers (NaN without)."""
+def _over_bound(reproj, ptr, inlier, image, max_px, ratio, floor, noise, need, bad):
+    """bad[j]: inlier j's error (pixels) is over its bound, or not finite.
+    The bound: max_px; with ratio > 0 also max(ratio x its track's median
+    inlier error, floor); with noise (per image; empty: none) also its
+    image's, but for the `need` best inliers of its track."""
     for k in prange(len(ptr) - 1):
-        v = values[ptr[k]:ptr[k + 1]][inlier[ptr[k]:ptr[k + 1]]]
-        out[k] = np.median(v) if len(v) else np.nan
+        lo, hi = ptr[k], ptr[k + 1]
+        v = np.sort(reproj[lo:hi][inlier[lo:hi]])
+        b, nth = max_px, np.inf
+        if len(v) and ratio > 0:
+            b = min(max_px, max(ratio * np.median(v), floor))
+        if len(v):
+            nth = v[min(need, len(v)) - 1]
+        for j in range(lo, hi):
+            bj = b
+            if len(noise) and not reproj[j] <= nth:
+                bj = min(bj, noise[image[j]])
+            bad[j] = inlier[j] and not reproj[j] <= bj
+
+
+@njit(parallel=True, cache=True)
+def _image_medians(values, image, rows, out, n):
+    """out[i]: the median of values over image i's rows (NaN without); n[i]:
+    how many. The rows gathered by image first (values' size in memory)."""
+    n[:] = 0
+    for j in range(len(values)):
+        if rows[j]:
+            n[image[j]] += 1
+    lo = np.zeros(len(n) + 1, np.int64)
+    lo[1:] = np.cumsum(n)
+    buf, fill = np.empty(lo[-1]), lo[:-1].copy()
+    for j in range(len(values)):
+        if rows[j]:
+            buf[fill[image[j]]] = values[j]
+            fill[image[j]] += 1
+    for i in prange(len(n)):
+        out[i] = np.median(buf[lo[i]:lo[i + 1]]) if n[i] else np.nan
+
+
+def image_medians(values, image, rows, n_images, at_least=IMAGE_NOISE_MIN):
+    """(n_images,) the median of `values` (M,) over each image's `rows` (M,
+    bool; `image` (M,) the image row of each); the median over all rows
+    for an image with fewer than `at_least` of them (NaN without any)."""
+    out, n = np.empty(n_images), np.empty(n_images, np.int64)
+    _image_medians(np.ascontiguousarray(values, dtype=np.float64), np.ascontiguousarray(image, dtype=np.int64),
+                   np.ascontiguousarray(rows, dtype=np.bool_), out, n)
+    few = n < at_least
+    if few.any():
+        out[few] = np.median(values[rows]) if rows.any() else np.nan
+    return out
 
 
 def track_errors(X, ptr, rays: TrackRays):
@@ -91,7 +138,11 @@ class TrackResult:
               the closest failure, or TOO_SHORT / FEW_INLIERS / REPROJECTION
     pairwise_points (T, 3) the winning pair's point before refinement
     n_inliers (T,) inliers per track
+    n_confirmed (T,) inliers within the pixel bound before the image's noise
+              pruned some (`noise_ratio`): the views that confirm the
+              point (n_inliers where it pruned none; 0 where not kept)
     dropped_reproj  observations dropped by the pixel bound
+    dropped_noise   and then by their images' noise (`noise_ratio`)
     timing_s  seconds per stage
     """
     kept: np.ndarray
@@ -103,7 +154,9 @@ class TrackResult:
     reasons: np.ndarray
     pairwise_points: np.ndarray
     n_inliers: np.ndarray
+    n_confirmed: np.ndarray
     dropped_reproj: int = 0
+    dropped_noise: int = 0
     timing_s: dict = field(default_factory=dict)
 
 
@@ -111,23 +164,26 @@ def concat(results):
     """One TrackResult of the tracks of several, in their order."""
     first = results[0]
     cat = {f: np.concatenate([getattr(r, f) for r in results]) for f in
-           ("kept", "points", "inlier", "errors", "parallax", "reasons", "pairwise_points", "n_inliers")}
+           ("kept", "points", "inlier", "errors", "parallax", "reasons", "pairwise_points", "n_inliers",
+            "n_confirmed")}
     reproj = None if first.reproj is None else np.concatenate([r.reproj for r in results])
     timing = {}
     for r in results:
         for k, v in r.timing_s.items():
             timing[k] = timing.get(k, 0.0) + v
-    return TrackResult(reproj=reproj, dropped_reproj=sum(r.dropped_reproj for r in results), timing_s=timing, **cat)
+    return TrackResult(reproj=reproj, dropped_reproj=sum(r.dropped_reproj for r in results),
+                       dropped_noise=sum(r.dropped_noise for r in results), timing_s=timing, **cat)
 
 
 def subset(result, scene, keep):
     """The TrackResult of the tracks `keep` (bool (T,)) of `scene`'s."""
     rows = keep[scene.track_of]
     per_track = {f: getattr(result, f)[keep] for f in ("kept", "points", "parallax", "reasons", "pairwise_points",
-                                                        "n_inliers")}
+                                                        "n_inliers", "n_confirmed")}
     per_obs = {f: getattr(result, f)[rows] for f in ("inlier", "errors")}
     return TrackResult(reproj=None if result.reproj is None else result.reproj[rows],
-                       dropped_reproj=result.dropped_reproj, timing_s=dict(result.timing_s), **per_track, **per_obs)
+                       dropped_reproj=result.dropped_reproj, dropped_noise=result.dropped_noise,
+                       timing_s=dict(result.timing_s), **per_track, **per_obs)
 
 
 def _polish(scene, rays, X0, inlier, refine, norm, eps, metric, points, errors):
@@ -151,7 +207,8 @@ def _polish(scene, rays, X0, inlier, refine, norm, eps, metric, points, errors):
 
 def retriangulate_tracks(scene: Scene, rays: TrackRays = None, *, method="l1",
                          max_error=math.radians(2.0), min_parallax=math.radians(1.5), max_pairs=10,
-                         refine="angular", max_reproj_error=None, outlier_ratio=None, min_track_length=2,
+                         refine="angular", max_reproj_error=None, outlier_ratio=None, noise_ratio=None,
+                         min_track_length=2,
                          metric=None, progress=None, cancelled=None) -> TrackResult:
     """Retriangulate every track of `scene` from its best two-view hypothesis.
 
@@ -179,7 +236,14 @@ def retriangulate_tracks(scene: Scene, rays: TrackRays = None, *, method="l1",
       its error exceeds that many times its track's median inlier error
       (and OUTLIER_FLOOR_PX): 3 is a 0.2% tail of the Rayleigh distribution
       of 2D Gaussian pixel errors, so what it drops is another point's
-      keypoint that a wrong match put into the track.
+      keypoint that a wrong match put into the track. Then, with
+      `noise_ratio`, an inlier is dropped where its error exceeds that many
+      times its image's median inlier error (`image_medians`, measured
+      once, as the pixel bound left them), but for its track's max(2,
+      min_track_length) best: the image's own noise, whose tail (a blurred
+      or small frame's weakest keypoints) no fixed bound in pixels fits at
+      every image size. A point whose best observations all exceed it is
+      kept (a coarser keypoint, still within the pixel bound).
     - Tracks with fewer than max(2, min_track_length) inliers are dropped.
     rays: `cameras.track_rays(scene)` when the caller has them.
     progress(stage, done, total) and cancelled() as in `angtri.control`.
@@ -231,31 +295,36 @@ def retriangulate_tracks(scene: Scene, rays: TrackRays = None, *, method="l1",
                 None if metric is None else np.ascontiguousarray(metric), points, errors)
         timing["refine"] = time.perf_counter() - t0
 
-    reproj, dropped = None, 0
+    reproj, dropped = None, [0, 0]
     need = max(2, int(min_track_length))
     enough = kept & (np.bincount(track_of[inlier], minlength=T) >= need)   # before the pixel bound
+    confirmed = None   # inliers within the pixel bound, before the image's noise prunes them
     if max_reproj_error is not None:
         checkpoint(cancelled)
         t0 = time.perf_counter()
-        bound = np.full(len(inlier), float(max_reproj_error))
-        again = None   # the tracks to measure: all, then those refined again
-        for rnd in range(PIXEL_ROUNDS + 1):
-            reproj = reprojection_errors(scene, np.nan_to_num(points), again, reproj)
-            if outlier_ratio is not None:   # and within `outlier_ratio` times its track's median
-                med = np.empty(T)
-                _median_inlier(reproj, ptr, inlier, med)
-                bound = np.minimum(float(max_reproj_error), np.maximum(outlier_ratio * med[track_of], OUTLIER_FLOOR_PX))
-            bad = inlier & ~(reproj <= bound)
-            if not bad.any():
-                break
-            inlier &= ~bad
-            dropped += int(bad.sum())
-            if rnd == PIXEL_ROUNDS or refine == "none":
-                break   # the rest dropped with the points where they are
-            again = np.zeros(T, np.bool_)
-            again[track_of[bad]] = True
-            _polish(scene, rays, points.copy(), inlier & again[track_of], refine, norm, eps,
-                    None if metric is None else np.ascontiguousarray(metric), points, errors)
+        noise = None   # phase 1: the pixel bound and the track's median; 2: and the image's noise
+        for phase in (1, 2) if noise_ratio is not None else (1,):
+            if phase == 2:   # each image's, as phase 1 left its inliers
+                confirmed = np.bincount(track_of[inlier], minlength=T)
+                noise = noise_ratio * image_medians(reproj, scene.track_image, inlier, scene.num_images)
+            again = None   # the tracks to measure: all, then those refined again
+            for rnd in range(PIXEL_ROUNDS + 1):
+                if rnd or phase == 1:
+                    reproj = reprojection_errors(scene, np.nan_to_num(points), again, reproj)
+                bad = np.empty(len(inlier), np.bool_)   # in one kernel: no bound held per observation
+                _over_bound(reproj, ptr, inlier, scene.track_image, float(max_reproj_error),
+                            -1.0 if outlier_ratio is None else float(outlier_ratio), OUTLIER_FLOOR_PX,
+                            np.empty(0) if noise is None else noise, need, bad)
+                if not bad.any():
+                    break
+                inlier &= ~bad
+                dropped[phase - 1] += int(bad.sum())
+                if rnd == PIXEL_ROUNDS or refine == "none":
+                    break   # the rest dropped with the points where they are
+                again = np.zeros(T, np.bool_)
+                again[track_of[bad]] = True
+                _polish(scene, rays, points.copy(), inlier & again[track_of], refine, norm, eps,
+                        None if metric is None else np.ascontiguousarray(metric), points, errors)
         timing["pixel_bound"] = time.perf_counter() - t0
 
     n_in = np.bincount(track_of[inlier], minlength=T)
@@ -265,5 +334,6 @@ def retriangulate_tracks(scene: Scene, rays: TrackRays = None, *, method="l1",
     inlier &= kept[track_of]
     points[~kept] = np.nan
     n_in[~kept] = 0
-    return TrackResult(kept, points, inlier, errors, reproj, parallax, reasons, pairwise, n_in, dropped,
-                       timing)
+    confirmed = n_in.copy() if confirmed is None else np.where(kept, np.maximum(confirmed, n_in), 0)
+    return TrackResult(kept, points, inlier, errors, reproj, parallax, reasons, pairwise, n_in, confirmed,
+                       dropped[0], dropped[1], timing)

@@ -44,6 +44,13 @@ _KINK = 1e-12
 # criterion: the rounding of a sum of a few terms is ~1e-15 of it, so a
 # line search below it only compares rounding errors.
 _FLAT = 1e-14
+# A polished point is not taken within this share of its mean distance to
+# its inliers' cameras from one of them (`refine_angular`): there that
+# observation's angle is undefined, and the criterion reaches its infimum
+# only where the rays meet behind a camera (the paper's cheirality failure:
+# with two views the sum of angles is least on one ray at its camera, as
+# the other ray points at that camera; descending, the point goes there).
+_CENTRE = 1e-6
 _LINF_P = (16.0, 128.0, 1024.0, 8192.0, 65536.0, 524288.0, 4194304.0)
 
 
@@ -484,7 +491,8 @@ def _descend_l1(x, xr, s, e, inlier, dirs, centres, size, n_in):
 def refine_angular(X, ptr, inlier, dirs, centres, norm, eps, out, out_err, out_take):
     """Each track's point polished over its inliers in the method's criterion
     (norm 0 l1, 1 l2, 2 linf; see above). A track takes the polished point
-    (out_take) only if its criterion fell and no inlier left eps; out_err
+    (out_take) only if its criterion fell, no inlier left eps and it is not
+    at an inlier's camera centre (`_CENTRE`); out_err
     holds every observation's angular error against the point kept."""
     P = np.array(_LINF_P)
     scratch = np.empty((len(ptr) - 1, 2, 3))   # each track's point and l1's point on a ray: no allocation per track
@@ -530,6 +538,10 @@ def refine_angular(X, ptr, inlier, dirs, centres, norm, eps, out, out_err, out_t
         else:
             start, end = _descend_l1(x, scratch[k, 1], s, e, inlier, dirs, centres, size, n_in)
         take = end < start and np.isfinite(x).all()
+        for o in range(s, e):   # not onto a camera centre, where its angular error is undefined
+            if take and inlier[o] and abs(x[0] - centres[o, 0]) + abs(x[1] - centres[o, 1]) \
+                    + abs(x[2] - centres[o, 2]) <= _CENTRE * size / n_in:
+                take = False
         if take:   # the errors at x, kept unless an inlier left eps (rare)
             for o in range(s, e):
                 out_err[o] = ray_error(x, dirs[o], centres[o])

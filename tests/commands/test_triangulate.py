@@ -336,3 +336,27 @@ def test_colmap_model_needs_images(tmp_path):
     fx = FIXTURES / "multiview_fisheye"
     p = run(fx / "model", "-o", tmp_path / "o", "-q")
     assert "needs --images" in one_error_line(p) and not (tmp_path / "o").exists()
+
+
+def test_a_view_the_noise_pruned_still_confirms_its_point():
+    """A point left with two inliers by its images' noise (`noise_ratio`)
+    was confirmed by more views, so it needs no verified match; one that
+    only two views ever saw needs one (`_two_views_verified`)."""
+    import dataclasses
+    from angtri.commands.triangulate import _two_views_verified
+    from angtri.tracks import retriangulate_tracks
+    from tests.tracks.test_tracks import _weak_tail
+    scene, _, k = _weak_tail(21)
+    tr = retriangulate_tracks(scene, max_reproj_error=4.0, outlier_ratio=3.0, noise_ratio=3.0)
+    assert tr.n_inliers[k] == 2 and tr.kept[k]
+    two_only = tr.kept & (tr.n_confirmed == 2)
+    two_only[np.flatnonzero(tr.kept & (np.arange(len(tr.kept)) != k))[:10]] = True   # and ten made so
+    tr = dataclasses.replace(tr, n_confirmed=np.where(two_only, 2, tr.n_confirmed))
+    for t in np.flatnonzero(two_only):   # two inliers each
+        r = np.arange(scene.track_ptr[t], scene.track_ptr[t + 1])
+        tr.inlier[r] = False
+        tr.inlier[r[:2]] = True
+        tr.n_inliers[t] = 2
+    _two_views_verified(scene, tr, np.empty((0, 2), np.int64))   # no verified match at all
+    assert tr.kept[k]
+    assert not tr.kept[two_only].any() and tr.kept[~two_only].all()

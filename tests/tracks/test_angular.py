@@ -129,3 +129,24 @@ def test_refine_none_is_the_winning_pairs_two_view_point():
     for k in np.flatnonzero(res.kept)[:30]:
         rows = np.arange(scene.track_ptr[k], scene.track_ptr[k + 1])
         assert min(angle_list(rays.dirs[rows], rays.centres[rows])(res.points[k])) < 1e-9
+
+
+def test_a_point_is_not_polished_onto_a_camera_centre():
+    """Camera b, 2 m behind a, sees the point at a's centre but for 0.03
+    degrees, on the side away from a's ray: l1's sum falls all the way to
+    a's centre along a's ray (the rays meet behind b), where a's angle is
+    undefined. The polish is refused there; the point stays where it was,
+    in front of both, within the error bound."""
+    from angtri.tracks.angular import refine_angular
+    da = np.array([0.3, 0.0, 1.0]) / math.hypot(0.3, 1.0)
+    db = np.array([-0.001, 0.0, 2.0]) / math.hypot(0.001, 2.0)
+    dirs, centres = np.array([da, db]), np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -2.0]])
+    X0 = np.array([[0.03, 0.0, 0.1]])   # on a's ray, 0.1 m out; 0.85 degrees off b's
+    f = angle_list(dirs, centres)
+    assert max(f(X0[0])) < math.radians(2.0)
+    along = [sum(f(s * da)) for s in (0.1, 0.01, 1e-4, 1e-8)]
+    assert along == sorted(along, reverse=True)   # the criterion's infimum is at a's centre
+    out, err, take = X0.copy(), np.empty(2), np.empty(1, np.bool_)
+    refine_angular(X0, np.array([0, 2]), np.ones(2, np.bool_), dirs, centres, 0, math.radians(2.0),
+                   out, err, take)
+    assert np.linalg.norm(out[0]) > 1e-3 and np.all(np.isfinite(out[0]))

@@ -129,3 +129,67 @@ def test_outlier_ratio_drops_what_its_tracks_median_disowns():
     np.testing.assert_array_equal(strict.inlier[others], loose.inlier[others])
     e = reprojection_errors(moved, np.nan_to_num(strict.points))
     assert (e[strict.inlier] <= OUTLIER_FLOOR_PX).all()
+
+
+def test_image_medians_are_numpys_per_image():
+    from angtri.tracks import image_medians
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        M, n_images = int(rng.integers(0, 300)), int(rng.integers(1, 12))
+        v, image, rows = rng.random(M), rng.integers(0, n_images, M), rng.random(M) < 0.7
+        got = image_medians(v, image, rows, n_images, at_least=5)
+        for i in range(n_images):
+            mine = rows & (image == i)
+            want = np.median(v[mine]) if mine.sum() >= 5 else (np.median(v[rows]) if rows.any() else np.nan)
+            assert got[i] == pytest.approx(want, nan_ok=True)
+
+
+def _weak_tail(seed):
+    """A pinhole scene with 0.2 px keypoint noise, a fifth of its
+    observations 1.3 px further off (an image's weakest keypoints, within
+    the track median's 1.5 px floor), and
+    one track with four of its six observations 2 px off; (scene, the
+    offset rows, that track)."""
+    scene, _ = synthetic_model("pinhole", n_points=300, n_images=6, seed=seed, point_noise=0.0, pixel_noise=0.2)
+    rng = np.random.default_rng(seed)
+    weak = rng.random(scene.num_observations) < 0.2
+    k = int(np.flatnonzero(scene.track_lengths == 6)[0])
+    rows = np.arange(scene.track_ptr[k], scene.track_ptr[k + 1])
+    weak[rows] = False
+    angle = rng.uniform(0, 2 * np.pi, scene.num_observations)
+    shift = np.where(weak, 1.3, 0.0)
+    shift[rows[:4]] = 2.0
+    kp = scene.kp_xy.copy()
+    g = scene.kp_ptr[scene.track_image] + scene.track_kp
+    kp[g] += shift[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+    return dataclasses.replace(scene, kp_xy=kp), weak, k
+
+
+def test_noise_ratio_prunes_each_images_tail_but_keeps_its_points():
+    """noise_ratio 3: after the pixel bound, an inlier over 3x its image's
+    median error (measured on what the bound left, here by numpy) leaves
+    its track unless it is one of the track's two best; every point stays,
+    refined again where it lost some, the mean error falls, and
+    n_confirmed keeps the views the bound had confirmed."""
+    scene, weak, k = _weak_tail(21)
+    base = retriangulate_tracks(scene, max_reproj_error=4.0, outlier_ratio=3.0)
+    pruned = retriangulate_tracks(scene, max_reproj_error=4.0, outlier_ratio=3.0, noise_ratio=3.0)
+    np.testing.assert_array_equal(pruned.kept, base.kept)
+    assert not (pruned.inlier & ~base.inlier).any()
+    lost = base.inlier & ~pruned.inlier
+    assert pruned.dropped_noise == lost.sum() and lost[weak].mean() > 0.6 and lost[~weak].mean() < 0.1
+    np.testing.assert_array_equal(pruned.n_confirmed, base.n_inliers)
+    assert pruned.n_inliers[k] == 2 and pruned.n_confirmed[k] == 6
+    # each image's bound, from the base model's errors (the pixel bound's result)
+    e0 = reprojection_errors(scene, np.nan_to_num(base.points))
+    noise = np.array([3 * np.median(e0[base.inlier & (scene.track_image == i)]) for i in range(scene.num_images)])
+    e = reprojection_errors(scene, np.nan_to_num(pruned.points))
+    for t in np.flatnonzero(pruned.kept):
+        r = np.arange(scene.track_ptr[t], scene.track_ptr[t + 1])
+        r = r[pruned.inlier[r]]
+        two_best = r[np.argsort(e[r])[:2]]
+        over = r[e[r] > noise[scene.track_image[r]] + 1e-9]
+        assert np.isin(over, two_best).all()
+    assert e[pruned.inlier].mean() < 0.85 * e0[base.inlier].mean()
+    moved = pruned.kept & (pruned.n_inliers < base.n_inliers)
+    assert np.median(np.linalg.norm(pruned.points[moved] - base.points[moved], axis=1)) > 1e-6
