@@ -46,10 +46,10 @@ _KINK = 1e-12
 _FLAT = 1e-14
 # A polished point is not taken within this share of its mean distance to
 # its inliers' cameras from one of them (`refine_angular`): there that
-# observation's angle is undefined, and the criterion reaches its infimum
-# only where the rays meet behind a camera (the paper's cheirality failure:
-# with two views the sum of angles is least on one ray at its camera, as
-# the other ray points at that camera; descending, the point goes there).
+# observation's angle is undefined. The descent ends there only where the
+# criterion's infimum is at that camera, as where two views' rays meet
+# behind the other camera (the paper's cheirality failure): l1's sum then
+# falls along the first ray all the way to its centre.
 _CENTRE = 1e-6
 _LINF_P = (16.0, 128.0, 1024.0, 8192.0, 65536.0, 524288.0, 4194304.0)
 
