@@ -16,27 +16,20 @@ import argparse
 
 import numpy as np
 
+import ring_proxy
 from angtri import synthetic
-from ring_proxy import render
 from street_proxy import REAL, photos, write_scene
 
 SIZE, F = 3648, 8664.0
 RINGS = ((10.0, 40), (30.0, 40), (50.0, 39))   # elevation (degrees), images
 
 
-def poses(radius=0.42, seed=0):
-    """cam_from_world (R, t) of the rings' images, each looking at the
-    temple's middle (with a little jitter)."""
+def poses(seed=0):
+    """cam_from_world (R, t) of the rings' images (`ring_proxy.poses`, each
+    ring half a step round from the last)."""
     rng = np.random.default_rng(seed)
-    target = np.array([0.0, 0.04, 0.0])
-    out = []
-    for r, (elevation, n) in enumerate(RINGS):
-        for k in range(n):
-            a, e = 2 * np.pi * (k + 0.5 * r) / n, np.radians(elevation + 0.5 * rng.normal())
-            c = target + radius * np.array([np.cos(e) * np.cos(a), np.sin(e), np.cos(e) * np.sin(a)])
-            R, _ = synthetic.look_at(c, target + 0.002 * rng.normal(size=3), up=(0.0, -1.0, 0.0))
-            out.append((R, -R @ c))
-    return out
+    return [p for r, (elevation, n) in enumerate(RINGS)
+            for p in ring_proxy.poses(n, elevation=elevation, phase=0.5 * r, rng=rng)]
 
 
 def main(out, real=REAL, size=SIZE, images=None):
@@ -51,7 +44,7 @@ def main(out, real=REAL, size=SIZE, images=None):
     cam = synthetic.camera("PINHOLE", size, size, [f, f, size / 2, size / 2])
     ps = poses()[:images]
     return write_scene(out, cam, ps, [f"museum_{k:03d}.jpg" for k in range(len(ps))],
-                       lambda R, t: render(cam, R, t, textures, ss=1, contrast=0.8, blur=0.0),
+                       lambda R, t: ring_proxy.render(cam, R, t, textures, ss=1, contrast=0.8, blur=0.0),
                        [cv2.IMWRITE_JPEG_QUALITY, 92])
 
 

@@ -94,13 +94,15 @@ def _surface(p, d, ax, which, textures, contrast):
     return ((200 + contrast * (tex - 128)) * shade)[:, None] * np.array([0.97, 1.0, 1.0], np.float32)
 
 
-def poses(n=47, radius=0.42, elevation=30.0, seed=0):
-    """cam_from_world (R, t) of each image, looking at the temple's middle."""
-    rng = np.random.default_rng(seed)
+def poses(n=47, radius=0.42, elevation=30.0, seed=0, phase=0.0, rng=None):
+    """cam_from_world (R, t) of each image, one every 360/n degrees from
+    `phase` of that step, looking at the temple's middle (jittered by
+    `rng`, default one seeded with `seed`)."""
+    rng = np.random.default_rng(seed) if rng is None else rng
     target = np.array([0.0, 0.04, 0.0])
     out = []
     for k in range(n):
-        a, e = 2 * np.pi * k / n, np.radians(elevation + 0.5 * rng.normal())
+        a, e = 2 * np.pi * (k + phase) / n, np.radians(elevation + 0.5 * rng.normal())
         c = target + radius * np.array([np.cos(e) * np.cos(a), np.sin(e), np.cos(e) * np.sin(a)])
         R, _ = synthetic.look_at(c, target + 0.002 * rng.normal(size=3), up=(0.0, -1.0, 0.0))
         out.append((R, -R @ c))

@@ -334,6 +334,6 @@ def retriangulate_tracks(scene: Scene, rays: TrackRays = None, *, method="l1",
     inlier &= kept[track_of]
     points[~kept] = np.nan
     n_in[~kept] = 0
-    confirmed = n_in.copy() if confirmed is None else np.where(kept, np.maximum(confirmed, n_in), 0)
+    confirmed = n_in.copy() if confirmed is None else np.where(kept, confirmed, 0)   # phase 2 only drops
     return TrackResult(kept, points, inlier, errors, reproj, parallax, reasons, pairwise, n_in, confirmed,
                        dropped[0], dropped[1], timing)
