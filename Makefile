@@ -51,10 +51,13 @@ reconstruct: install
 	$(BIN)/angtri triangulate data_fixtures/multiview_equirect/model --images data_fixtures/multiview_equirect/images \
 	  -o $(OUT)/triangulate_equirect --overwrite
 	$(BIN)/angtri triangulate data_fixtures/multiview_fisheye/transforms.json -o $(OUT)/triangulate_nerfstudio --overwrite
+	$(BIN)/angtri triangulate data_fixtures/multiview_pinhole/poses_bounds.npy -o $(OUT)/triangulate_llff --overwrite
+	$(BIN)/angtri triangulate data_fixtures/multiview_pinhole/cameras_sphere.npz --normalised -o $(OUT)/triangulate_neus --overwrite
 	@echo "retriangulate outputs: $(OUT)/pinhole $(OUT)/fisheye $(OUT)/equirect (points.ply, sparse/, report.json, report.html)"
 	@echo "pair outputs: $(OUT)/pair_fisheye $(OUT)/pair_equirect (points.ply, report.json, report.html)"
 	@echo "triangulate outputs: $(OUT)/triangulate_fisheye $(OUT)/triangulate_equirect (sparse/, points.ply, report.json, report.html)"
 	@echo "  and from nerfstudio's transforms.json: $(OUT)/triangulate_nerfstudio (also sparse_pc.ply, transforms.json)"
+	@echo "  from LLFF's poses_bounds.npy: $(OUT)/triangulate_llff; from NeuS's cameras_sphere.npz: $(OUT)/triangulate_neus (also points_normalised.ply)"
 
 bench: install
 	$(BIN)/python benchmarks/bench_kernels.py

@@ -137,9 +137,56 @@ def check_target(target, overwrite=False, inputs=()):
 
 
 def _umask():
+    """The process's umask, read where the system shows it (Linux's
+    /proc/self/status), so that the process's own is never changed; else
+    by os.umask, set and put back at once (its only documented way)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+UNDISTORTED = "undistorted"
+NO_PINHOLE = ("EQUIRECTANGULAR",)   # a 360 image has no pinhole view of all it sees
+
+
+def check_undistortable(scene):
+    """An OutputError (one line) where a camera of `scene` has no pinhole
+    undistortion (`write_undistorted`), before any work."""
+    bad = sorted({c.model_name for c in scene.cameras.values()} & set(NO_PINHOLE))
+    if bad:
+        raise OutputError(f"--undistort: {bad[0]} cameras have no pinhole undistortion "
+                          "(undistorted/ is for loaders that take pinhole cameras only)")
+
+
+def write_undistorted(sparse, images, folder, *, names=None):
+    """`folder` (new) with images/ and sparse/0/: the model at `sparse`
+    undistorted to PINHOLE cameras by COLMAP's image undistorter
+    (`pycolmap.undistort_images`; the points3D as they are, the images
+    resampled), the layout the reference 3D Gaussian splatting loader and
+    nerfstudio's and gsplat's colmap loaders read. images: the folder the
+    model's image names are relative to; names: only these images (default
+    all). COLMAP's extra outputs (stereo/, its scripts) are left out. A
+    model's cameras must have a pinhole undistortion (`check_undistortable`)."""
+    import pycolmap
+    folder = Path(folder)
+    work = folder.with_name(folder.name + ".work")
+    try:
+        pycolmap.undistort_images(str(work), str(sparse), str(images), image_names=list(names or []),
+                                  output_type="COLMAP")
+        folder.mkdir()
+        (work / "images").rename(folder / "images")
+        (folder / "sparse").mkdir()
+        (work / "sparse").rename(folder / "sparse" / "0")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return folder
 
 
 @contextmanager

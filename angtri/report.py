@@ -13,14 +13,13 @@ import time
 import numpy as np
 from numba import njit, prange
 
+from .tracks import TRACK_REASONS
 from .twoview import Status
 
 # report.json names of discard reasons: two-view Status values, and the
-# track-level reasons of `tracks` (too short, too few inliers, too few once
-# observations over the pixel bound are dropped)
+# track-level reasons `tracks` defines (TRACK_REASONS)
 REASONS = {int(Status.BEHIND): "behind_camera", int(Status.LARGE_ERROR): "large_error",
-           int(Status.LOW_PARALLAX): "low_parallax", int(Status.DEGENERATE): "degenerate",
-           -1: "too_short", -2: "few_inliers", -3: "large_reprojection_error", -4: "two_views_unverified"}
+           int(Status.LOW_PARALLAX): "low_parallax", int(Status.DEGENERATE): "degenerate", **TRACK_REASONS}
 
 
 def discarded(codes):

@@ -263,6 +263,8 @@ PAIR_KINDS = {
     "fisheye": ("OPENCV_FISHEYE", 512, 512, [140.0, 140.0, 256.0, 256.0, 0.02, 0.0, 0.0, 0.0]),
     "equirect": ("EQUIRECTANGULAR", 1024, 512, [1024.0, 512.0]),
 }
+# the walks: the pairs' cameras and a pinhole one (the pose formats that know no other: LLFF, NeuS)
+SEQUENCE_KINDS = dict(PAIR_KINDS, pinhole=("SIMPLE_PINHOLE", 480, 360, [260.0, 240.0, 180.0]))
 
 
 def room_pair(kind, seed=0):
@@ -278,7 +280,7 @@ def room_pair(kind, seed=0):
 def room_sequence(kind, n=4, seed=0):
     """(camera, [cam_from_world (R, t)] * n): a short walk through the room,
     each camera turned a little more than the last (the multi-view fixtures)."""
-    cam = camera(*PAIR_KINDS[kind])
+    cam = camera(*SEQUENCE_KINDS[kind])
     poses = []
     for k in range(n):
         s = k / max(n - 1, 1)

@@ -106,6 +106,13 @@ def _track_options(p, noise=False):
                        "two best (each image's noise: its points stay)" if noise else ""))
 
 
+def _undistort_option(p, needs=""):
+    p.add_argument("--undistort", action="store_true", help="also undistorted/: images/ and sparse/0/ "
+                   "with PINHOLE cameras and the same points, made by COLMAP's image undistorter, for "
+                   "loaders that take pinhole cameras only (the reference 3D Gaussian splatting code: "
+                   "`train.py -s OUTPUT/undistorted`)" + needs)
+
+
 def _matcher_options(p):
     p.add_argument("--features", choices=("sift", "orb", "akaze", "brisk"), default="sift",
                    help="OpenCV detector and descriptor (default: sift)")
@@ -146,6 +153,7 @@ def build_parser():
     _method_options(r, "an observation", " of a pair")
     _track_options(r)
     r.add_argument("--images", metavar="DIR", help="image folder: colour points from the images")
+    _undistort_option(r, " (needs --images)")
     r.set_defaults(func=_retriangulate)
 
     q = sub.add_parser("pair", help="match and triangulate two images with known cameras and pose",
@@ -167,20 +175,27 @@ def build_parser():
     q.set_defaults(func=_pair)
 
     m = sub.add_parser("triangulate", help="a sparse model from posed images (any camera model)",
-                       description="Detect features once per posed image (a COLMAP model's images, "
-                       "found by name under --images; or nerfstudio's transforms.json frames), match image pairs along their known epipolar "
-                       "geometry (verified as in `pair`), build tracks (never two keypoints of one image "
-                       "in a track), triangulate them pairwise with the method and the discard rules, "
-                       "refine, and write sparse/ (cameras and poses as given, every image's keypoints "
-                       "as its points2D, the new points3D), points.ply, report.json and report.html "
-                       "into --output. The model's own points3D are ignored. From a transforms.json also "
-                       "sparse_pc.ply and a copy of the json with ply_file_path set, so that "
+                       description="Detect features once per posed image, match image pairs along "
+                       "their known epipolar geometry (verified as in `pair`), build tracks (never two "
+                       "keypoints of one image in a track), triangulate them pairwise with the method "
+                       "and the discard rules, refine, and write sparse/ (cameras and poses as given, "
+                       "every image's keypoints as its points2D, the new points3D; images named relative "
+                       "to their folder), points.ply, report.json and report.html into --output. Posed "
+                       "images come from a COLMAP model (its points3D ignored), a transforms.json "
+                       "(nerfstudio, instant-ngp, NeRF-synthetic), LLFF's poses_bounds.npy or NeuS/IDR's "
+                       "cameras_sphere.npz / cameras.npz, told apart by content. From a transforms.json "
+                       "also sparse_pc.ply and a copy of the json with ply_file_path set, so that "
                        "`ns-train splatfacto --data OUTPUT` starts from these points.")
-    m.add_argument("model", metavar="MODEL", help="COLMAP model folder (binary or text) with cameras and "
-                   "poses, or nerfstudio's transforms.json (or the folder holding it)")
+    m.add_argument("model", metavar="MODEL", help="COLMAP model folder (binary or text), a transforms.json, "
+                   "poses_bounds.npy or cameras_sphere.npz / cameras.npz, or the folder holding one")
     m.add_argument("--images", metavar="DIR", help="image folder: required for a COLMAP model (its image "
-                   "names, sub-folders allowed); for a transforms.json, the frames by file name instead "
-                   "of its file_path (e.g. nerfstudio's downscaled images_2/: intrinsics are scaled)")
+                   "names, sub-folders allowed); for the other formats, the images by file name instead "
+                   "of the folder the format names (e.g. a downscaled images_2/ or images_4/: "
+                   "intrinsics are scaled)")
+    m.add_argument("--normalised", action="store_true", help="NeuS/IDR: also points_normalised.ply, the "
+                   "points in the unit-sphere frame of its scale_mat (points.ply and sparse/ stay in "
+                   "the world frame of world_mat)")
+    _undistort_option(m)
     m.add_argument("--pairs", metavar="FILE", help="hloc-style pairs file (`name0 name1` per line). "
                    "Without it: every pair for up to 20 images; beyond that, for each image the up "
                    "to 20 others whose view cones overlap its own most")
@@ -230,9 +245,10 @@ def _matching(a):
 def _retriangulate(a, run):
     from ..commands import retriangulate
     res = retriangulate.main(model=a.model, output=a.output, overwrite=a.overwrite, images=a.images,
-                             **_angles(a), **_tracks(a), **run)
+                             undistort=a.undistort, **_angles(a), **_tracks(a), **run)
+    extra = ", undistorted/" if a.undistort else ""
     return retriangulate.summary(res) + [_timing(res.timing_s),
-                                         f"wrote {a.output}/points.ply, sparse/, report.json, report.html"]
+                                         f"wrote {a.output}/points.ply, sparse/, report.json, report.html{extra}"]
 
 
 def _pair(a, run):
@@ -255,10 +271,12 @@ def _cores():
 def _triangulate(a, run):
     from ..commands import triangulate
     res = triangulate.main(model=a.model, images=a.images, output=a.output, pairs=a.pairs, cache=a.cache,
-                           workers=a.workers,
+                           workers=a.workers, normalised=a.normalised, undistort=a.undistort,
                            overwrite=a.overwrite, min_track_length=a.min_track_length, **_angles(a),
                            **_tracks(a), **_matching(a), **run)
-    extra = ", sparse_pc.ply, transforms.json" if res.options.get("poses") == "nerfstudio" else ""
+    extra = ", sparse_pc.ply, transforms.json" if res.options.get("poses") == "transforms" else ""
+    extra += ", points_normalised.ply" if a.normalised else ""
+    extra += ", undistorted/" if a.undistort else ""
     return triangulate.summary(res) + [_timing(res.timing_s),
                                        f"wrote {a.output}/sparse/, points.ply, report.json, report.html{extra}"]
 

@@ -10,7 +10,9 @@ file) from the repository root.
 - multiview_{fisheye,equirect}/: a rendered walk through the room, its
   COLMAP model (cameras and poses) and images for `angtri triangulate`;
   multiview_fisheye/transforms.json: the same poses as nerfstudio writes
-  them (OpenGL camera-to-world).
+  them (OpenGL camera-to-world);
+- multiview_pinhole/: also its poses as LLFF, NeuS/IDR and instant-ngp
+  write them (poses_bounds.npy, cameras_sphere.npz, transforms_ngp.json).
 """
 import json
 import sys
@@ -58,12 +60,12 @@ def pairs():
         print(f"{out}: {cam.model_name} {cam.width}x{cam.height} pair")
 
 
-def sequences(n=4):
-    """multiview_{fisheye,equirect}/: a rendered walk of n images through the
-    textured room, a COLMAP text model of its cameras and poses (no points)
-    for `angtri triangulate`, and scene.json with the room."""
+def sequences(n=4, kinds=tuple(synthetic.SEQUENCE_KINDS)):
+    """multiview_{fisheye,equirect,pinhole}/: a rendered walk of n images
+    through the textured room, a COLMAP text model of its cameras and poses
+    (no points) for `angtri triangulate`, and scene.json with the room."""
     textures = synthetic.room_textures(seed=5)
-    for kind in synthetic.PAIR_KINDS:
+    for kind in kinds:
         cam, poses = synthetic.room_sequence(kind, n)
         out = HERE / f"multiview_{kind}"
         (out / "images").mkdir(parents=True, exist_ok=True)
@@ -98,7 +100,37 @@ def transforms():
     print(f"{out / 'transforms.json'}: {len(frames)} frames")
 
 
-if __name__ == "__main__":   # make_fixtures.py [models|pairs|sequences|transforms|all [FOLDER]]
-    todo = ["models", "pairs", "sequences", "transforms"] if len(sys.argv) < 2 or sys.argv[1] == "all" else [sys.argv[1]]
+def formats():
+    """multiview_pinhole/'s poses in the other formats `angtri triangulate`
+    reads, written from its COLMAP model by their documented layouts:
+    poses_bounds.npy (LLFF; images/ beside it), cameras_sphere.npz (NeuS/IDR,
+    world_mat_i scaled per image, a scale_mat to a sphere round the room)
+    and transforms_ngp.json (instant-ngp's form: camera_angle_x, no w, h or
+    camera_model, aabb_scale)."""
+    import numpy as np
+    from angtri.io import llff, neus
+    out = HERE / "multiview_pinhole"
+    scene = colmap.read_model(out / "model", points=False)
+    llff.write_llff(scene, out / llff.POSES, bounds=np.tile([0.2, 3.0], (scene.num_images, 1)))
+    S = np.diag([1.8, 1.8, 1.8, 1.0])
+    S[:3, 3] = (0.05, -0.1, 0.1)
+    neus.write_neus(scene, out / "cameras_sphere.npz", scale_mat=S)
+    cam = scene.camera(0)
+    f, cx, cy = (float(p) for p in cam.params)
+    frames = []
+    for k, name in enumerate(scene.names):
+        R, t = scene.pose(k)
+        c2w = np.eye(4)
+        c2w[:3, :3] = R.T @ np.diag([1.0, -1.0, -1.0])
+        c2w[:3, 3] = -R.T @ t
+        frames.append({"file_path": f"./images/{name}", "sharpness": 100.0, "transform_matrix": c2w.tolist()})
+    d = {"camera_angle_x": 2 * float(np.arctan(cam.width / 2 / f)), "aabb_scale": 4, "frames": frames}
+    (out / "transforms_ngp.json").write_text(json.dumps(d, indent=1) + "\n")
+    print(f"{out}: {llff.POSES}, cameras_sphere.npz, transforms_ngp.json")
+
+
+if __name__ == "__main__":   # make_fixtures.py [models|pairs|sequences|transforms|formats|all [FOLDER]]
+    todo = (["models", "pairs", "sequences", "transforms", "formats"] if len(sys.argv) < 2 or sys.argv[1] == "all"
+            else [sys.argv[1]])
     for name in todo:
         globals()[name]()

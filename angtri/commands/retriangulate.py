@@ -57,6 +57,10 @@ class Retriangulated:
     def kept(self):
         return self.tracks.kept
 
+    def to_pycolmap(self):
+        """The output model as a `pycolmap.Reconstruction` (what sparse/ holds)."""
+        return colmap.to_reconstruction(self.scene)
+
     @cached_property
     def report(self):
         """report.json's content (`report_dict`), made once."""
@@ -71,7 +75,9 @@ def compute(scene: Scene, *, method="l1", max_error=math.radians(2.0), min_paral
     `max_reproj_error`, pixels, None: off). Angles in radians. images: an
     image folder to colour the points from (their mean colour over the
     inlier observations; points seen only in missing images keep theirs).
-    progress(stage, done, total) and cancelled() as in `angtri.control`."""
+    progress(stage, done, total) and cancelled() as in `angtri.control`.
+    scene: a Scene, a `pycolmap.Reconstruction` or a model folder's path."""
+    scene = colmap.as_scene(scene)
     refine = refine_mode(refine)
     if scene.num_points == 0:
         raise colmap.ModelError("the model has no 3D points to retriangulate")
@@ -254,14 +260,25 @@ def _report_page(result, rep, path):
                       run=rep["run"])
 
 
-def main(*, model, output, overwrite=False, progress=None, cancelled=None, **options) -> Retriangulated:
+def main(*, model, output, overwrite=False, undistort=False, progress=None, cancelled=None,
+         **options) -> Retriangulated:
     """Read the COLMAP model at `model`, retriangulate (`compute`'s
-    options), and write the outputs into `output`, whole or not at all."""
+    options), and write the outputs into `output`, whole or not at all.
+    undistort: also undistorted/ (`export.write_undistorted`; needs the
+    `images` option, every image there)."""
     inputs = (model, options.get("images"))
     export.check_target(output, overwrite, inputs)
+    if undistort and options.get("images") is None:
+        raise colmap.ModelError("--undistort needs --images (the folder holding the model's images)")
     t0 = time.perf_counter()
     Stage(progress, cancelled, "reading model", 1)
     scene = colmap.read_model(model)
+    if undistort:
+        export.check_undistortable(scene)
+        missing = _images.find(options["images"], scene.names)[1]
+        if missing:
+            raise colmap.ModelError(f"--undistort: {len(missing)} of the model's images are not under "
+                                    f"{options['images']} ({missing[0]}, ...)")
     t_read = time.perf_counter() - t0
     result = compute(scene, progress=progress, cancelled=cancelled, **options)
     result.timing_s["read"] = t_read
@@ -269,4 +286,7 @@ def main(*, model, output, overwrite=False, progress=None, cancelled=None, **opt
     Stage(progress, cancelled, "writing outputs", 1)
     with export.atomic_dir(output, overwrite, inputs, cancelled) as tmp:
         write(result, tmp, cancelled=cancelled)
+        if undistort:
+            Stage(progress, cancelled, "undistorting images", 1)
+            export.write_undistorted(tmp / "sparse", options["images"], tmp / export.UNDISTORTED)
     return result

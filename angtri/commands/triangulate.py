@@ -4,10 +4,11 @@
     result = compute(scene, "images/")     # a Triangulated
     with export.atomic_dir("out") as tmp:
         write(result, tmp)                 # sparse/, points.ply, report.json, report.html
-or, from nerfstudio's poses,
-    tf = io.nerfstudio.read_transforms("data/transforms.json")
-    result = compute(tf.scene, tf.paths)
-    ... write(result, tmp, transforms=tf)  # and sparse_pc.ply, transforms.json
+or, from any pose format angtri reads (`io.posed`: transforms.json,
+poses_bounds.npy, cameras_sphere.npz, ...),
+    posed = io.posed.read_posed("data/transforms.json")
+    result = compute(posed.scene, posed.paths)
+    ... write(result, tmp, transforms=posed.transforms)  # and sparse_pc.ply, transforms.json
 or `main(model=..., images=..., output=...)` for all of it.
 
 Features once per image (`matching.features`), pose-guided matching per pair
@@ -31,9 +32,11 @@ from .. import _pool, export, images as _images, matching, multiview, report
 from ..cameras import track_rays
 from ..control import Stage, checkpoint
 from ..io import colmap, h5, nerfstudio
+from ..io.posed import read_posed
 from ..io.colmap import ModelError
 from ..scene import Scene, csr
-from ..tracks import UNVERIFIED, TrackResult, concat, per_track_mean, refine_mode, retriangulate_tracks, subset
+from ..tracks import (NEARER, UNVERIFIED, TrackResult, concat, depth_outliers, per_track_mean, refine_mode,
+                      retriangulate_tracks, subset)
 
 DEG = 180.0 / math.pi
 
@@ -72,6 +75,10 @@ class Triangulated:
     timing_s: dict
     notes: tuple = ()
 
+    def to_pycolmap(self):
+        """The output model as a `pycolmap.Reconstruction` (what sparse/ holds)."""
+        return colmap.to_reconstruction(self.scene)
+
 
 def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_error=math.radians(2.0),
             min_parallax=math.radians(1.5), min_track_length=2, max_pairs=10, refine="angular",
@@ -92,7 +99,9 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
     `if __name__ == "__main__":` guard that Python's multiprocessing asks
     for (the workers are spawned and import the main module). Angles in
     radians; the other options as `retriangulate.compute` and
-    `matching.match` take them."""
+    `matching.match` take them. scene: a Scene, a `pycolmap.Reconstruction`
+    or a COLMAP model folder's path (its points ignored)."""
+    scene = colmap.as_scene(scene, points=False)
     refine = refine_mode(refine)
     if scene.num_images < 2:
         raise ModelError(f"{scene.num_images} posed image(s); triangulation needs at least two")
@@ -180,6 +189,9 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
                               radius_px=epipolar_px, **track_options)
         refused = rounds["refused"]
         del rounds
+    t0 = time.perf_counter()
+    _drop(tr, built, depth_outliers(built, tr), NEARER)   # the floaters of two-view points
+    timing["depth_check"] = time.perf_counter() - t0
     T = built.num_points
     if not tr.kept.any():
         raise ModelError(f"no point survived: {sum(n_kp)} keypoints, {stages.get('depth_support', stages.get('mutual', 0))} "
@@ -404,25 +416,34 @@ def _two_views_verified(built, tr, verified):
     drop = np.flatnonzero(two)[~ok]
     X = np.full_like(tr.points, np.nan)
     X[drop] = tr.points[drop]
+    _drop(tr, built, drop, UNVERIFIED)
+    return X
+
+
+def _drop(tr, built, drop, reason):
+    """Drop the kept tracks `drop` (indices or a bool mask) of the
+    TrackResult `tr`, in place, for `reason`."""
+    drop = np.flatnonzero(drop) if np.asarray(drop).dtype == bool else np.asarray(drop, np.int64)
     tr.kept[drop] = False
-    tr.reasons[drop] = UNVERIFIED
+    tr.reasons[drop] = reason
     tr.inlier &= tr.kept[built.track_of]
     tr.points[drop] = np.nan
     tr.n_inliers[drop] = 0
     tr.n_confirmed[drop] = 0
-    return X
 
 
 # --- outputs ------------------------------------------------------------------------------------
 
-def write(result: Triangulated, folder, *, transforms=None, cancelled=None):
+def write(result: Triangulated, folder, *, transforms=None, normalisation=None, cancelled=None):
     """sparse/ (binary COLMAP model: cameras and poses as given, every
     image's keypoints as its points2D, the new points3D), points.ply,
     report.json and report.html into the existing folder `folder`; with
     `transforms` (the `io.nerfstudio.Transforms` the scene came from) also
     sparse_pc.ply (float x, y, z and uchar colours, as ns-process-data
     writes it) and a copy of the json for that folder, its ply_file_path
-    set: a dataset folder `ns-train splatfacto --data` takes as it is."""
+    set: a dataset folder `ns-train splatfacto --data` takes as it is;
+    with `normalisation` (an `io.neus.Normalisation`) points_normalised.ply,
+    the points in its unit-sphere frame."""
     folder = Path(folder)
     s = result.scene
     t0 = time.perf_counter()
@@ -434,6 +455,8 @@ def write(result: Triangulated, folder, *, transforms=None, cancelled=None):
     if transforms is not None:
         export.write_ply(folder / "sparse_pc.ply", s.xyz, s.rgb, xyz_type="<f4")
         nerfstudio.write_transforms(transforms, folder / "transforms.json", ply_file_path="sparse_pc.ply")
+    if normalisation is not None:
+        export.write_ply(folder / "points_normalised.ply", normalisation.to_normalised(s.xyz), s.rgb)
     result.timing_s["write"] = time.perf_counter() - t0
     checkpoint(cancelled)
     t0 = time.perf_counter()
@@ -519,37 +542,46 @@ def _report_page(result, rep, path):
     report.write_html(path, f"angtri triangulate — {rep['method']}", rows, stat_rows, figs, [table], run=rep["run"])
 
 
-def main(*, model, images=None, output, pairs=None, overwrite=False, progress=None, cancelled=None,
-         **options) -> Triangulated:
-    """Read the posed images of `model` (a COLMAP model folder, or
-    nerfstudio's transforms.json or the folder holding it), match the images
-    (under `images`: required for a COLMAP model; for a transforms.json its
-    file paths, or their file names under `images`), triangulate
-    (`compute`'s options) and write the outputs into `output`, whole or not
-    at all. pairs: an hloc-style pairs file."""
+def main(*, model, images=None, output, pairs=None, overwrite=False, normalised=False, undistort=False,
+         progress=None, cancelled=None, **options) -> Triangulated:
+    """Read the posed images of `model` (a COLMAP model folder, a
+    transforms.json of nerfstudio, instant-ngp or NeRF-synthetic, LLFF's
+    poses_bounds.npy, NeuS/IDR's cameras npz, or a folder holding one:
+    `io.posed`), match the images (under `images`: required for a COLMAP
+    model; for the others it replaces the folder the format names),
+    triangulate (`compute`'s options) and write the outputs into `output`,
+    whole or not at all. pairs: an hloc-style pairs file; normalised: also
+    points_normalised.ply, the points in a NeuS/IDR capture's unit-sphere
+    frame (its scale_mat); undistort: also undistorted/ (images/ and
+    sparse/0/ with PINHOLE cameras, `export.write_undistorted`)."""
     Stage(progress, cancelled, "reading model", 1)
     t0 = time.perf_counter()
-    tf = nerfstudio.transforms_path(model)
-    if tf is None and images is None:
-        raise ModelError(f"{model}: a COLMAP model needs --images (the folder holding its images)")
     inputs = (model, images, pairs, options.get("cache"))
     export.check_target(output, overwrite, inputs)
-    if tf is not None:
-        tf = nerfstudio.read_transforms(tf, images)
-        scene, image_paths = tf.scene, tf.paths
-        inputs += tuple({p.parent for p in tf.paths})
+    posed = read_posed(model, images)
+    if normalised and posed.normalisation is None:
+        raise ModelError(f"{model}: --normalised needs a NeuS/IDR cameras npz with scale_mat_0")
+    if undistort:
+        export.check_undistortable(posed.scene)
+    if posed.paths is not None:
+        inputs += tuple({p.parent for p in posed.paths})
         export.check_target(output, overwrite, inputs)
-    else:
-        scene, image_paths = colmap.read_model(model, points=False), images
+    scene = posed.scene
     pair_names = None if pairs is None else multiview.read_pairs(pairs, scene.names)
     t_read = time.perf_counter() - t0
-    result = compute(scene, image_paths, pairs=pair_names, progress=progress, cancelled=cancelled, **options)
+    result = compute(scene, posed.paths if posed.paths is not None else images, pairs=pair_names,
+                     progress=progress, cancelled=cancelled, **options)
     result.timing_s["read"] = t_read
-    result.options.update(model=str(model), pairs=None if pairs is None else str(pairs),
-                          poses="colmap" if tf is None else "nerfstudio")
-    if tf is not None:
-        result = dataclasses.replace(result, notes=tuple(tf.notes))
+    result.options.update(model=str(model), pairs=None if pairs is None else str(pairs), poses=posed.format)
+    notes = list(posed.notes)
+    if posed.paths is not None:
+        notes.append(f"sparse/ names each image by its path relative to {posed.image_root}")
+    result = dataclasses.replace(result, notes=tuple(notes))
     Stage(progress, cancelled, "writing outputs", 1)
     with export.atomic_dir(output, overwrite, inputs, cancelled) as tmp:
-        write(result, tmp, transforms=tf, cancelled=cancelled)
+        write(result, tmp, transforms=posed.transforms,
+              normalisation=posed.normalisation if normalised else None, cancelled=cancelled)
+        if undistort:
+            Stage(progress, cancelled, "undistorting images", 1)
+            export.write_undistorted(tmp / "sparse", posed.image_root, tmp / export.UNDISTORTED)
     return result

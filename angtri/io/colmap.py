@@ -12,6 +12,7 @@ refusal is one `ModelError` line naming the file and what is wrong.
 pycolmap is the reference in the tests, and is imported here only for a
 camera model the table below lacks.
 """
+import os
 import struct
 from pathlib import Path
 
@@ -866,6 +867,22 @@ def write_model(scene: Scene, folder):
 
 
 # --- pycolmap adapters ----------------------------------------------------------------------
+
+def as_scene(model, *, points=True) -> Scene:
+    """The `Scene` of `model`: a Scene (as it is), a `pycolmap.Reconstruction`
+    (`from_reconstruction`) or the path of a COLMAP model folder
+    (`read_model`; points=False skips its points3D). A TypeError naming
+    these for anything else."""
+    if isinstance(model, Scene):
+        return model
+    if isinstance(model, (str, os.PathLike)):
+        return read_model(model, points=points)
+    import pycolmap
+    if isinstance(model, pycolmap.Reconstruction):
+        return from_reconstruction(model)
+    raise TypeError(f"expected an angtri Scene, a pycolmap.Reconstruction or the path of a COLMAP model "
+                    f"folder, not {type(model).__module__}.{type(model).__qualname__}")
+
 
 def from_reconstruction(rec) -> Scene:
     """The `Scene` of a `pycolmap.Reconstruction` (written by pycolmap's own

@@ -8,7 +8,10 @@ COLMAP pixel minus 0.5), `descriptors` (D, N) uint8, `scores` (N,) float32,
 enlarged by for the detector), `binary`.
 matches.h5: one group per pair `name0/name1` ("/" in a name as "-", as
 hloc) holding `matches0` (N0,) int32 (-1: no match) and `matching_scores0`
-(N0,) float64 (angtri: minus the match's angular error in radians), and
+(N0,) float32 with hloc's meaning (in [0, 1], higher is better, 0 where
+there is no match: hloc's `min_match_score` keeps the matches scoring
+above it): exp(-e / SCORE_SCALE) of the match's angular error e, and
+angtri's `angular_error0` (N0,) float64 (radians, the error itself),
 `verified0` (N0,) bool (the match passed every stage of the matcher, not
 only its geometry), `pending0` (N0,) bool (its last stages are still to
 run), and attribute `stages` (JSON: matches left after each stage of the
@@ -23,6 +26,15 @@ from pathlib import Path
 import numpy as np
 
 from ..matching import Features
+
+
+SCORE_SCALE = 1e-3   # radians: an angular error of 1 mrad (1 px at a focal length of 1000 px) scores 1/e
+
+
+def match_score(error):
+    """hloc's `matching_scores0` of matches with angular errors `error`
+    (radians): in (0, 1], 1 at no error, lower as the error grows."""
+    return np.exp(-np.asarray(error, np.float64) / SCORE_SCALE).astype(np.float32)
 
 
 def pair_key(name0, name1):
@@ -120,11 +132,14 @@ class MatchStore(_Store):
             del self.file[key]
         m = np.full(n0, -1, np.int32)
         m[i0] = i1
-        s = np.zeros(n0, np.float64)
-        s[i0] = -np.asarray(error, np.float64)
+        e = np.zeros(n0, np.float64)
+        e[i0] = error
+        s = np.zeros(n0, np.float32)
+        s[i0] = match_score(error)
         g = self.file.create_group(key)
         g.create_dataset("matches0", data=m)
         g.create_dataset("matching_scores0", data=s)
+        g.create_dataset("angular_error0", data=e)
         v = np.zeros(n0, bool)
         v[i0] = True if verified is None else verified
         g.create_dataset("verified0", data=v)
@@ -143,7 +158,7 @@ class MatchStore(_Store):
         g = self.file[pair_key(*pair)]
         m = g["matches0"][()]
         i0 = np.flatnonzero(m >= 0).astype(np.int32)
-        return (i0, m[i0], (-g["matching_scores0"][()][i0]).astype(np.float32), g["verified0"][()][i0],
+        return (i0, m[i0], g["angular_error0"][()][i0].astype(np.float32), g["verified0"][()][i0],
                 json.loads(g.attrs["stages"]))
 
     def stages(self, pair):

@@ -1,4 +1,10 @@
-"""nerfstudio's transforms.json <-> `Scene` (posed images, no points).
+"""nerfstudio's, instant-ngp's and NeRF-synthetic's transforms.json <-> `Scene` (posed images, no points).
+
+The three are one format family (instant-ngp's colmap2nerf.py defined it,
+nerfstudio extended it): the same frames, poses and pixel convention; they
+differ in how the intrinsics are given (below), which one reader covers.
+instant-ngp's `aabb_scale`, `scale` and `offset` only place its own
+training volume and are ignored: points are in the json's world frame.
 
 A transforms.json gives each frame's `file_path` (relative to the json's
 folder) and `transform_matrix`, camera-to-world in OpenGL's convention (x
@@ -12,6 +18,7 @@ t = -R C. Points triangulated from such a scene are in the json's world
 frame, the one nerfstudio's `ply_file_path` expects.
 """
 import json
+import math
 import os
 import struct
 from pathlib import Path
@@ -24,15 +31,16 @@ from .colmap import ModelError, check_camera
 
 TRANSFORMS = "transforms.json"
 MODELS = ("OPENCV", "OPENCV_FISHEYE", "EQUIRECTANGULAR", "PINHOLE")
-_INTRINSICS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "k3", "k4", "p1", "p2", "camera_model")
+_INTRINSICS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "k3", "k4", "p1", "p2", "camera_model",
+               "camera_angle_x", "camera_angle_y", "is_fisheye")
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0])
 
 
 def transforms_path(path):
-    """The transforms.json at `path` (the file, or the folder holding one),
-    or None where `path` is neither."""
+    """The transforms.json at `path` (the file, whatever its name, or the
+    folder holding one), or None where `path` is neither."""
     path = Path(path)
-    if path.is_file() and path.suffix.lower() == ".json":
+    if path.is_file():
         return path
     if path.is_dir() and (path / TRANSFORMS).is_file() and not any(
             (path / f"cameras.{e}").is_file() for e in ("bin", "txt")):
@@ -51,12 +59,25 @@ def _number(d, key, where, default=None):
 
 def _camera(d, where, size):
     """(Camera, note) of the intrinsics in `d` for an image of `size` (w, h):
-    scaled where the image is the json's size divided by a whole number."""
-    model = d.get("camera_model", "OPENCV")
+    scaled where the image is the json's size divided by a whole number.
+    instant-ngp's and NeRF-synthetic's forms: no camera_model (OPENCV, or
+    OPENCV_FISHEYE where `is_fisheye`), w and h absent (the image's size),
+    the focal length as a field of view `camera_angle_x` (and `_y`) in
+    radians where fl_x (fl_y) is absent: fl = w / 2 / tan(angle / 2)."""
+    model = d.get("camera_model", "OPENCV_FISHEYE" if d.get("is_fisheye") is True else "OPENCV")
     if model not in MODELS:
         raise ModelError(f"{where}: camera_model {model!r} is not one of {', '.join(MODELS)}")
-    w, h = _number(d, "w", where), _number(d, "h", where)
     iw, ih = size
+    w, h = _number(d, "w", where, iw), _number(d, "h", where, ih)
+    d = dict(d)
+    for fl, angle, side in (("fl_x", "camera_angle_x", w), ("fl_y", "camera_angle_y", h)):
+        if d.get(fl) is None and d.get(angle) is not None:
+            a = _number(d, angle, where)
+            if not 0 < a < math.pi:
+                raise ModelError(f"{where}: {angle} must be a field of view in (0, pi) radians")
+            d[fl] = side / 2 / math.tan(a / 2)
+    if model != "EQUIRECTANGULAR" and d.get("fl_x") is None:
+        raise ModelError(f"{where}: lacks 'fl_x' (or 'camera_angle_x')")
     note = None
     if (iw, ih) != (w, h):
         k = round(w / iw) if iw else 0
@@ -148,14 +169,17 @@ def _jpeg_size(b):
 
 
 class Transforms(NamedTuple):
-    """A transforms.json read: the Scene (posed images, no points), each
-    image row's file, notes for the user (intrinsics scaled), the json as
-    read and its path."""
+    """A transforms.json read: the Scene (posed images, no points; each
+    image named by its path relative to `root`), each image row's file,
+    notes for the user (intrinsics scaled), the json as read, its path, and
+    `root`: the deepest folder holding every image (`images/` for
+    nerfstudio's layout), the one a COLMAP loader joins the names to."""
     scene: Scene
     paths: list
     notes: list
     source: dict
     path: Path
+    root: Path
 
 
 def read_transforms(path, images=None) -> Transforms:
@@ -174,18 +198,16 @@ def read_transforms(path, images=None) -> Transforms:
     frames = d.get("frames") if isinstance(d, dict) else None
     if not isinstance(frames, list) or not frames:
         raise ModelError(f"{json_path}: holds no frames")
-    cams, cam_of, names, paths, R, t, notes = {}, [], [], [], [], [], []
+    cams, cam_of, paths, R, t, notes = {}, [], [], [], [], []
     keys = {}
     for n, fr in enumerate(frames):
         where = f"{json_path}: frame {n}"
         if not isinstance(fr, dict) or not isinstance(fr.get("file_path"), str):
             raise ModelError(f"{where}: needs a file_path and a transform_matrix")
         p = json_path.parent / fr["file_path"]   # an absolute file_path stays as it is
-        name = _name(fr["file_path"], json_path.parent)
         if images is not None:
-            p = Path(images) / Path(name).name
-        paths.append(_with_suffix(p))
-        names.append(name)
+            p = Path(images) / Path(fr["file_path"]).name
+        paths.append(_with_suffix(Path(os.path.abspath(p))))
         intr = {k: fr.get(k, d.get(k)) for k in _INTRINSICS}
         cam, note = _camera({k: v for k, v in intr.items() if v is not None}, where, image_size(paths[-1]))
         if note and note not in notes:
@@ -199,22 +221,14 @@ def read_transforms(path, images=None) -> Transforms:
         Ri, ti = _pose(fr.get("transform_matrix"), where)
         R.append(Ri)
         t.append(ti)
+    root = Path(images) if images is not None else Path(os.path.commonpath([p.parent for p in paths]))
+    names = [p.relative_to(root).as_posix() if images is None else p.name for p in paths]
     if len(set(names)) < len(names):
         raise ModelError(f"{json_path}: a file_path appears twice")
     n = len(frames)
     scene = Scene.from_poses(cams, np.arange(1, n + 1), names, cam_of, quaternion_from_rotation(np.array(R)),
                              np.array(t))
-    return Transforms(scene, paths, notes, d, json_path)
-
-
-def _name(file_path, folder):
-    """The image's name in a COLMAP model: its path relative to the json's
-    folder (or the file name of one outside it), '/'-separated."""
-    p = Path(os.path.normpath(folder / file_path))
-    try:
-        return p.relative_to(os.path.normpath(folder)).as_posix()
-    except ValueError:
-        return p.name
+    return Transforms(scene, paths, notes, d, json_path, root)
 
 
 def _with_suffix(p):

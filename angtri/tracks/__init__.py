@@ -28,11 +28,52 @@ OUTLIER_FLOOR_PX = 1.5             # `outlier_ratio` never drops an observation 
                                    # for its track's median (its image's median has no floor)
 IMAGE_NOISE_MIN = 20               # inliers an image needs for its own median (else all images')
 
-# Track-level discard reasons beyond the two-view `Status` codes (report.REASONS names them).
+# Track-level discard reasons beyond the two-view `Status` codes, and their
+# report.json names (`report.REASONS` adds the two-view ones): defined here only.
 TOO_SHORT = -1        # fewer than two observations
 FEW_INLIERS = -2      # fewer inliers than the minimum track length
 REPROJECTION = -3     # fewer than that once observations over the pixel bound are dropped
 UNVERIFIED = -4       # two views only, on a match that passed the matcher's geometry only (triangulate)
+NEARER = -5           # two views only, much nearer a camera than its neighbours in that image (`depth_outliers`)
+TRACK_REASONS = {TOO_SHORT: "too_short", FEW_INLIERS: "few_inliers", REPROJECTION: "large_reprojection_error",
+                 UNVERIFIED: "two_views_unverified", NEARER: "nearer_than_neighbours"}
+NEAR_RATIO = 0.5      # `depth_outliers`: nearer than this fraction of the neighbours' median distance
+NEAR_NEIGHBOURS = 8   # the neighbours: the kept points nearest in the image, at least this many
+
+
+def depth_outliers(scene: Scene, result, *, ratio=NEAR_RATIO, k=NEAR_NEIGHBOURS):
+    """(T,) bool: the kept points only two views confirm (`n_confirmed`)
+    that one of those views sees much nearer than the points around it:
+    their distance from that camera is under `ratio` times the median
+    distance of the `k` other points whose inlier keypoints lie nearest in
+    the image (pixels). The floaters of a two-view point: a wrong match or
+    a point near the focus of expansion of a forward motion, with too
+    little parallax to place it, lands in front of the surface; a point on
+    a real surface has neighbours at its own depth. Distances, not depths
+    along the optical axis, so any camera model (fisheye, 360) is judged
+    alike. An image with no more than k inlier points is not judged."""
+    from scipy.spatial import cKDTree
+    T = len(result.kept)
+    two = result.kept & (result.n_confirmed == 2)
+    out = np.zeros(T, bool)
+    if not two.any():
+        return out
+    rows = np.flatnonzero(result.inlier)
+    track, img = scene.track_of[rows], scene.track_image[rows]
+    xy = scene.kp_xy[scene.kp_ptr[img] + scene.track_kp[rows]]
+    dist = np.linalg.norm(result.points[track] - scene.centres[img], axis=1)
+    order = np.argsort(img, kind="stable")
+    bounds = np.searchsorted(img[order], np.arange(scene.num_images + 1))
+    for i in range(scene.num_images):
+        r = order[bounds[i]:bounds[i + 1]]
+        q = np.flatnonzero(two[track[r]])
+        if len(r) <= k or not len(q):
+            continue
+        _, nb = cKDTree(xy[r]).query(xy[r[q]], k + 1)
+        nb = nb[:, 1:]   # the point itself is its own nearest
+        near = dist[r[q]] < ratio * np.median(dist[r][nb], axis=1)
+        out[track[r[q[near]]]] = True
+    return out
 
 
 def refine_mode(refine):

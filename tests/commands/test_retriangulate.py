@@ -184,3 +184,23 @@ def test_python_api_matches_the_command(tmp_path):
     back = angtri.read_model(tmp_path / "o" / "sparse")
     np.testing.assert_array_equal(back.xyz, res.scene.xyz)
     np.testing.assert_array_equal(back.track_kp, res.scene.track_kp)
+
+
+def test_python_api_takes_and_gives_pycolmap_reconstructions(tmp_path):
+    """hloc's and pycolmap's users hold a pycolmap.Reconstruction: the same
+    result as from the Scene and from the folder's path, given back as one
+    (pycolmap's own reading of the points is the reference)."""
+    import pycolmap
+    model = FIXTURES / "fisheye_model"
+    ref = angtri.retriangulate(angtri.read_model(model), method="l2")
+    for given in (pycolmap.Reconstruction(str(model)), model, str(model)):
+        res = angtri.retriangulate(given, method="l2")
+        np.testing.assert_array_equal(res.scene.xyz, ref.scene.xyz)
+        np.testing.assert_array_equal(res.scene.track_kp, ref.scene.track_kp)
+    rec = ref.to_pycolmap()
+    assert isinstance(rec, pycolmap.Reconstruction) and rec.num_points3D() == ref.scene.num_points
+    got = np.array([rec.points3D[int(i)].xyz for i in ref.scene.point_ids])
+    np.testing.assert_array_equal(got, ref.scene.xyz)
+    for bad in ({"cameras": {}}, 3, None):
+        with pytest.raises(TypeError, match="expected an angtri Scene, a pycolmap.Reconstruction or the path"):
+            angtri.retriangulate(bad)

@@ -188,6 +188,25 @@ def test_python_api_matches_the_command(tmp_path):
     np.testing.assert_array_equal(X, res.scene.xyz)
 
 
+def test_python_api_takes_and_gives_pycolmap_reconstructions():
+    """A pycolmap.Reconstruction of the posed images (as hloc holds one) or
+    the folder's path: the same model as from the Scene; to_pycolmap() gives
+    it back as pycolmap reads it."""
+    import angtri
+    fx = FIXTURES / "multiview_fisheye"
+    pairs = [("view0.jpg", "view1.jpg")]
+    ref = angtri.triangulate_images(angtri.read_model(fx / "model", points=False), fx / "images", pairs=pairs)
+    for given in (pycolmap.Reconstruction(str(fx / "model")), fx / "model"):
+        res = angtri.triangulate_images(given, fx / "images", pairs=pairs)
+        np.testing.assert_array_equal(res.scene.xyz, ref.scene.xyz)
+    rec = ref.to_pycolmap()
+    assert rec.num_points3D() == ref.scene.num_points and rec.num_reg_images() == 4
+    got = np.array([rec.points3D[int(i)].xyz for i in ref.scene.point_ids])
+    np.testing.assert_array_equal(got, ref.scene.xyz)
+    with pytest.raises(TypeError, match="expected an angtri Scene, a pycolmap.Reconstruction"):
+        angtri.triangulate_images([1, 2], fx / "images")
+
+
 def test_worker_processes_give_the_same_model(monkeypatch):
     """The features in a worker process of their own and the pair stages on
     two (forced for a small scene), against all in this process: the same
@@ -254,7 +273,7 @@ def _pairs_file(tmp_path, text):
     return f
 
 
-# --- poses from nerfstudio ---------------------------------------------------------------------
+# --- poses from nerfstudio, LLFF, NeuS/IDR, instant-ngp ---------------------------------------------------------------------
 
 def _points_by_id(sparse):
     rec = pycolmap.Reconstruction(str(sparse))
@@ -330,6 +349,77 @@ def test_transforms_json_with_downscaled_images(tmp_path):
     p = run(path, "--images", data / "images_2", "-o", tmp_path / "bad", "-q")
     assert "frame 1: the image is 200x200, the json says 512x512" in one_error_line(p)
     assert not (tmp_path / "bad").exists()
+
+
+def test_sparse_names_join_as_splatting_loaders_do(tmp_path):
+    """nerfstudio's dataset layout (transforms.json beside images/, file
+    paths `images/...`): sparse/ names each image relative to images/, so
+    the documented joins find every file: gsplat's and nerfstudio's colmap
+    parsers (DATA/images/NAME), the reference 3DGS loader
+    (DATA/images/basename(NAME))."""
+    import os
+    from tests.io.test_nerfstudio import transforms_from_model
+    fx = FIXTURES / "multiview_fisheye"
+    data = tmp_path / "data"
+    shutil.copytree(fx / "images", data / "images")
+    path = transforms_from_model(fx / "model", data / "images", data)
+    assert json.loads(path.read_text())["frames"][0]["file_path"].startswith("images/")
+    p = run(path, "-o", data / "out", "-q")
+    assert p.returncode == 0, p.stderr
+    rec = pycolmap.Reconstruction(str(data / "out" / "sparse"))
+    names = [im.name for im in rec.images.values()]
+    assert len(names) == 4
+    for name in names:
+        assert (data / "images" / name).is_file()                        # gsplat, nerfstudio
+        assert Path(os.path.join(data / "images", os.path.basename(name))).is_file()   # 3DGS
+
+
+FORMAT_FILES = ("poses_bounds.npy", "cameras_sphere.npz", "transforms_ngp.json")
+
+
+@pytest.fixture(scope="module")
+def pinhole_from_colmap(tmp_path_factory):
+    fx = FIXTURES / "multiview_pinhole"
+    out = tmp_path_factory.mktemp("colmap") / "out"
+    p = run(fx / "model", "--images", fx / "images", "-o", out, "-q")
+    assert p.returncode == 0, p.stderr
+    return out
+
+
+@pytest.mark.parametrize("name", FORMAT_FILES)
+def test_every_pose_format_gives_the_colmap_models_points(tmp_path, pinhole_from_colmap, name):
+    """LLFF, NeuS/IDR and instant-ngp files of the pinhole walk (written from
+    its COLMAP model by their documented layouts): the same points as from
+    the model, on the room's walls; NeuS's --normalised cloud is the points
+    in scale_mat's frame."""
+    import open3d as o3d
+    fx = FIXTURES / "multiview_pinhole"
+    out = tmp_path / "out"
+    args = ["--normalised"] if name.endswith(".npz") else []
+    p = run(fx / name, "-o", out, *args)
+    assert p.returncode == 0, p.stderr
+    a, b = _points_by_id(pinhole_from_colmap / "sparse"), _points_by_id(out / "sparse")
+    assert len(a) >= 1000 and abs(len(a) - len(b)) <= 0.001 * len(a)
+    if len(a) == len(b):   # poses equal to 1e-16; refinement stops within its tolerance
+        assert np.abs(a - b).max() < 1e-5 * np.abs(a).max()
+    _, rel, _ = room_errors(fx, out)
+    assert np.median(rel) <= 0.005
+    if args:
+        assert "points_normalised.ply" in p.stdout
+        S = np.diag([1.8, 1.8, 1.8, 1.0])
+        S[:3, 3] = (0.05, -0.1, 0.1)
+        ply = o3d.io.read_point_cloud(str(out / "points.ply"))
+        X = np.asarray(ply.points)
+        Y = np.asarray(o3d.io.read_point_cloud(str(out / "points_normalised.ply")).points)
+        np.testing.assert_allclose(Y * 1.8 + S[:3, 3], X, atol=1e-9 * np.abs(X).max())
+    else:
+        assert not (out / "points_normalised.ply").exists()
+
+
+def test_normalised_needs_a_scale_mat(tmp_path):
+    fx = FIXTURES / "multiview_pinhole"
+    p = run(fx / "poses_bounds.npy", "-o", tmp_path / "o", "--normalised", "-q")
+    assert "--normalised needs a NeuS/IDR cameras npz" in one_error_line(p) and not (tmp_path / "o").exists()
 
 
 def test_colmap_model_needs_images(tmp_path):

@@ -59,3 +59,26 @@ def test_feature_store_reader_sees_what_the_writer_wrote(tmp_path):
         assert g.upsample == 2.0 and "im.jpg" in store
     r.close()
     w.close()
+
+
+def test_scores_have_hlocs_meaning(tmp_path):
+    """matching_scores0 as hloc reads it (its get_matches, then
+    `scores > min_match_score`): in [0, 1], higher for the smaller angular
+    error, so hloc's filter keeps the best matches, never drops them all;
+    the error itself is in angular_error0."""
+    rng = np.random.default_rng(5)
+    n0, i0, i1, err, ver, pend = _matches(rng, 60, 40)
+    with h5.MatchStore(tmp_path / "matches.h5", {}) as store:
+        store.put(("a.jpg", "b.jpg"), n0, i0, i1, err, ver, {}, pend)
+    with h5py.File(tmp_path / "matches.h5", "r") as f:
+        g = f["a.jpg/b.jpg"]
+        m, scores, e = g["matches0"][()], g["matching_scores0"][()], g["angular_error0"][()]
+    idx = np.flatnonzero(m != -1)             # hloc's get_matches
+    assert set(idx) == set(i0) and ((scores[idx] > 0) & (scores[idx] <= 1)).all() and (scores[m == -1] == 0).all()
+    by_kp = dict(zip(i0, err))
+    np.testing.assert_array_equal(e[idx], [by_kp[i] for i in idx])
+    order = np.argsort(e[idx])
+    assert (np.diff(scores[idx][order]) <= 0).all()   # a larger error never scores higher
+    for min_match_score in (0.05, 0.2, 0.5):
+        kept = idx[scores[idx] > min_match_score]
+        assert 0 < len(kept) < len(idx) and e[kept].max() < e[np.setdiff1d(idx, kept)].min()

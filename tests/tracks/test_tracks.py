@@ -193,3 +193,50 @@ def test_noise_ratio_prunes_each_images_tail_but_keeps_its_points():
     assert e[pruned.inlier].mean() < 0.85 * e0[base.inlier].mean()
     moved = pruned.kept & (pruned.n_inliers < base.n_inliers)
     assert np.median(np.linalg.norm(pruned.points[moved] - base.points[moved], axis=1)) > 1e-6
+
+
+def test_depth_outliers_are_the_two_view_floaters():
+    """Three cameras before a wall 10 m off, its points seen by all three or
+    by two; two-view points placed along the rays of wall points, at 1 m
+    (floaters) and at 0.8 of the wall's distance (a plausible relief): only
+    the floaters are flagged, and never a point three views confirm."""
+    from types import SimpleNamespace
+
+    from angtri.cameras import project
+    from angtri.scene import Scene, quaternion_from_rotation
+    from angtri.synthetic import camera, look_at
+    from angtri.tracks import depth_outliers
+    rng = np.random.default_rng(7)
+    cam = camera("SIMPLE_PINHOLE", 640, 480, [500.0, 320.0, 240.0])
+    poses = [look_at(np.array([x, 0.0, 0.0]), np.array([x, 0.0, 10.0])) for x in (-0.5, 0.0, 0.5)]
+    wall = np.column_stack([rng.uniform(-4, 4, 600), rng.uniform(-3, 3, 600), np.full(600, 10.0)])
+    C1 = -poses[1][0].T @ poses[1][1]
+    kind = rng.choice(["three", "two", "floater", "relief"], len(wall), p=[0.55, 0.25, 0.1, 0.1])
+    X = wall.copy()
+    X[kind == "floater"] = C1 + (wall[kind == "floater"] - C1) / 10.0        # 1 m from camera 1
+    X[kind == "relief"] = C1 + 0.8 * (wall[kind == "relief"] - C1)
+    views = [(0, 1, 2) if k == "three" else (1, 2) for k in kind]
+    kps, seen = [[], [], []], [[] for _ in X]   # keypoints per image; (image, keypoint) per point
+    for c, (R, t) in enumerate(poses):
+        xy = project(cam, X @ R.T + t)
+        for j, v in enumerate(views):
+            if c in v:
+                seen[j].append((c, len(kps[c])))
+                kps[c].append(xy[j])
+    qs = quaternion_from_rotation(np.array([p[0] for p in poses]))
+    scene = Scene.from_poses({1: cam}, [1, 2, 3], ["a", "b", "c"], [1, 1, 1], qs, np.array([p[1] for p in poses]),
+                             keypoints=[np.array(k) for k in kps])
+    n = np.array([len(v) for v in views])
+    obs_img = np.array([c for s in seen for c, _ in s])
+    obs_kp = np.array([i for s in seen for _, i in s])
+    scene = scene.with_points(np.arange(1, len(X) + 1), X, np.zeros((len(X), 3)), np.zeros(len(X)),
+                              np.r_[0, np.cumsum(n)], obs_img, obs_kp)
+    result = SimpleNamespace(kept=np.ones(len(X), bool), n_confirmed=n, inlier=np.ones(len(obs_img), bool),
+                             points=X)
+    flagged = depth_outliers(scene, result)
+    assert flagged[kind == "floater"].all()
+    assert not flagged[kind != "floater"].any()
+    # a dropped track is no neighbour and is not judged
+    result.kept[kind == "floater"] = False
+    result.inlier &= result.kept[scene.track_of]
+    assert not depth_outliers(scene, result).any()

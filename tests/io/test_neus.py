@@ -1,0 +1,99 @@
+"""NeuS/IDR cameras npz: world_mat_i against pycolmap's projection (NeuS's
+integer pixel centres), the RQ decomposition against known K, R, t, the
+scale_mat normalisation, bad files."""
+import shutil
+
+import numpy as np
+import pycolmap
+import pytest
+from scipy.spatial.transform import Rotation
+
+from angtri.io import neus
+from angtri.io.colmap import ModelError
+from tests.helpers import FIXTURES
+
+FX = FIXTURES / "multiview_pinhole"
+
+
+def test_world_mats_project_as_pycolmap_does():
+    """Independent of the reader: P @ X of the fixture's world_mat_i is
+    pycolmap's projection of X less half a pixel (NeuS's pixel (0, 0) is
+    the top-left pixel's centre, COLMAP's (0.5, 0.5))."""
+    rec = pycolmap.Reconstruction(str(FX / "model"))
+    ims = sorted(rec.images.values(), key=lambda i: i.name)
+    X = np.random.default_rng(0).uniform(-1, 1, (50, 3)) * [1.5, 1.0, 1.0]
+    with np.load(FX / "cameras_sphere.npz") as z:
+        for k, im in enumerate(ims):
+            P = z[f"world_mat_{k}"]
+            x = (P[:3, :3] @ X.T + P[:3, 3:]).T
+            Xc = (im.cam_from_world().matrix() @ np.c_[X, np.ones(len(X))].T).T
+            front = Xc[:, 2] > 0.1
+            ref = rec.cameras[im.camera_id].img_from_cam(Xc[front])
+            assert np.abs(x[front, :2] / x[front, 2:] - (ref - 0.5)).max() < 1e-9
+
+
+def test_reads_the_colmap_poses_and_camera():
+    scene, files, notes, norm = neus.read_neus(FX)
+    rec = pycolmap.Reconstruction(str(FX / "model"))
+    by_name = {im.name: im for im in rec.images.values()}
+    assert notes == [] and scene.names == sorted(by_name) == [f.name for f in files]
+    for k, name in enumerate(scene.names):
+        R, t = scene.pose(k)
+        M = by_name[name].cam_from_world().matrix()
+        assert np.abs(R - M[:, :3]).max() < 1e-12 and np.abs(t - M[:, 3]).max() < 1e-12
+        f, cx, cy = rec.cameras[by_name[name].camera_id].params
+        cam = scene.camera(k)
+        assert cam.model_name == "PINHOLE" and np.allclose(cam.params, [f, f, cx, cy], rtol=1e-12)
+    # the normalisation: world = S @ normalised
+    S = np.diag([1.8, 1.8, 1.8, 1.0])
+    S[:3, 3] = (0.05, -0.1, 0.1)
+    X = np.random.default_rng(1).normal(size=(10, 3))
+    assert np.allclose(norm.scale_mat, S) and np.allclose(S[:3, :3] @ norm.to_normalised(X).T + S[:3, 3:], X.T)
+
+
+def test_decompose_recovers_known_k_r_t():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        K = np.array([[rng.uniform(200, 3000), rng.uniform(-1e-3, 1e-3), rng.uniform(100, 900)],
+                      [0, rng.uniform(200, 3000), rng.uniform(100, 900)], [0, 0, 1]])
+        R = Rotation.random(random_state=rng.integers(1 << 30)).as_matrix()
+        t = rng.normal(size=3) * 3
+        for scale in (rng.uniform(0.01, 100), -rng.uniform(0.01, 100)):   # P is known up to any scale
+            Kd, Rd, td = neus.decompose(scale * K @ np.c_[R, t])
+            assert np.allclose(Kd, K, rtol=1e-9, atol=1e-9) and np.allclose(Rd, R, atol=1e-12)
+            assert np.allclose(td, t, atol=1e-9) and np.linalg.det(Rd) > 0
+
+
+def _npz(tmp_path, **edits):
+    shutil.copytree(FX / "images", tmp_path / "image")
+    with np.load(FX / "cameras_sphere.npz") as z:
+        d = {k: z[k] for k in z.files}
+    for k, v in edits.items():
+        if v is None:
+            d.pop(k)
+        else:
+            d[k] = v
+    np.savez(tmp_path / "cameras.npz", **d)
+    return tmp_path / "cameras.npz"
+
+
+def test_idr_layout_and_missing_scale_mat(tmp_path):
+    path = _npz(tmp_path, **{f"scale_mat_{k}": None for k in range(4)})
+    scene, files, notes, norm = neus.read_neus(tmp_path)   # the folder: cameras.npz, image/
+    assert norm is None and files[0] == tmp_path / "image" / "view0.jpg" and path.is_file()
+
+
+@pytest.mark.parametrize("edits, message", [
+    ({"world_mat_2": None}, "world_mat_i must be numbered 0..N-1 without gaps"),
+    ({"world_mat_4": np.eye(4)}, "5 cameras .*, but .* holds 4 images"),
+    ({"world_mat_1": np.ones((2, 2))}, "world_mat_1: must be a 4x4 \\(or 3x4\\) matrix"),
+    ({"world_mat_1": np.diag([1.0, 1.0, 0.0, 1.0])}, "world_mat_1: not a camera's projection"),
+    ({"world_mat_0": np.array([[300.0, 30, 240, 0], [0, 300, 180, 0], [0, 0, 1, 0], [0, 0, 0, 1]])},
+     "world_mat_0: K has a skew of 30"),
+    ({"scale_mat_0": np.zeros((4, 4))}, "scale_mat_0 must be an invertible 4x4 matrix"),
+])
+def test_bad_files_are_one_line_errors(tmp_path, edits, message):
+    path = _npz(tmp_path, **edits)
+    with pytest.raises(ModelError, match=message) as e:
+        neus.read_neus(path)
+    assert "\n" not in str(e.value) and str(path) in str(e.value)
