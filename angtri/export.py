@@ -165,26 +165,28 @@ def check_undistortable(scene):
                           "(undistorted/ is for loaders that take pinhole cameras only)")
 
 
-def write_undistorted(sparse, images, folder, *, names=None):
+def write_undistorted(sparse, images, folder):
     """`folder` (new) with images/ and sparse/0/: the model at `sparse`
     undistorted to PINHOLE cameras by COLMAP's image undistorter
     (`pycolmap.undistort_images`; the points3D as they are, the images
     resampled), the layout the reference 3D Gaussian splatting loader and
     nerfstudio's and gsplat's colmap loaders read. images: the folder the
-    model's image names are relative to; names: only these images (default
-    all). COLMAP's extra outputs (stereo/, its scripts) are left out. A
-    model's cameras must have a pinhole undistortion (`check_undistortable`)."""
+    model's image names are relative to. COLMAP's extra outputs (stereo/,
+    its scripts) are left out. The model's cameras must have a pinhole
+    undistortion (`check_undistortable`)."""
     import pycolmap
     folder = Path(folder)
     work = folder.with_name(folder.name + ".work")
+    level = pycolmap.logging.minloglevel   # COLMAP's progress lines off while it runs (warnings stay)
     try:
-        pycolmap.undistort_images(str(work), str(sparse), str(images), image_names=list(names or []),
-                                  output_type="COLMAP")
+        pycolmap.logging.minloglevel = max(level, int(pycolmap.logging.WARNING))
+        pycolmap.undistort_images(str(work), str(sparse), str(images), output_type="COLMAP")
         folder.mkdir()
         (work / "images").rename(folder / "images")
         (folder / "sparse").mkdir()
         (work / "sparse").rename(folder / "sparse" / "0")
     finally:
+        pycolmap.logging.minloglevel = level
         shutil.rmtree(work, ignore_errors=True)
     return folder
 

@@ -113,9 +113,30 @@ def _undistort_option(p, needs=""):
                    "`train.py -s OUTPUT/undistorted`)" + needs)
 
 
-def _matcher_options(p):
-    p.add_argument("--features", choices=("sift", "orb", "akaze", "brisk"), default="sift",
-                   help="OpenCV detector and descriptor (default: sift)")
+DETECTORS = ("sift", "orb", "akaze", "brisk")
+
+
+def _detector_or_h5(value):
+    from ..io.hloc import is_h5
+    if value in DETECTORS or is_h5(value):
+        return value
+    raise argparse.ArgumentTypeError(f"must be one of {', '.join(DETECTORS)} or hloc's features .h5 file, "
+                                     f"not {value!r}")
+
+
+def _matcher_options(p, hloc=False):
+    if hloc:
+        p.add_argument("--features", type=_detector_or_h5, default="sift", metavar="{sift,orb,akaze,brisk,FILE.h5}",
+                       help="OpenCV detector and descriptor (default: sift), or hloc's features.h5 "
+                       "(SuperPoint, DISK, ALIKED, ...; with --matches and --pairs)")
+        p.add_argument("--matches", metavar="FILE.h5", help="hloc's matches.h5 for --pairs (LightGlue, "
+                       "SuperGlue, ...; with --features FILE.h5): its matches are checked against the "
+                       "poses (triangulated within the discard rules and --epipolar-px in both images; "
+                       "within 1 px and with depth support to make a two-view point alone) instead of "
+                       "angtri's own matching")
+    else:
+        p.add_argument("--features", choices=DETECTORS, default="sift",
+                       help="OpenCV detector and descriptor (default: sift)")
     p.add_argument("--matcher", choices=("verified", "fast"), default="verified",
                    help="verified (default): mutual epipolar matches, then kept only if they "
                    "triangulate within 1 px, agree in orientation and scale with their neighbours "
@@ -209,7 +230,7 @@ def build_parser():
     m.add_argument("--min-track-length", type=_positive_int, default=2, metavar="N",
                    help="observations a point needs (default: 2: two-view tracks are kept)")
     _track_options(m, noise=True)
-    _matcher_options(m)
+    _matcher_options(m, hloc=True)
     m.set_defaults(func=_triangulate)
 
     e = sub.add_parser("evaluate", help="reproduce the paper's evaluation (Tables 2 and 3, Fig. 5)",
@@ -271,7 +292,7 @@ def _cores():
 def _triangulate(a, run):
     from ..commands import triangulate
     res = triangulate.main(model=a.model, images=a.images, output=a.output, pairs=a.pairs, cache=a.cache,
-                           workers=a.workers, normalised=a.normalised, undistort=a.undistort,
+                           workers=a.workers, normalised=a.normalised, undistort=a.undistort, matches=a.matches,
                            overwrite=a.overwrite, min_track_length=a.min_track_length, **_angles(a),
                            **_tracks(a), **_matching(a), **run)
     extra = ", sparse_pc.ply, transforms.json" if res.options.get("poses") == "transforms" else ""

@@ -31,7 +31,7 @@ import numpy as np
 from .. import _pool, export, images as _images, matching, multiview, report
 from ..cameras import track_rays
 from ..control import Stage, checkpoint
-from ..io import colmap, h5, nerfstudio
+from ..io import colmap, h5, hloc, nerfstudio
 from ..io.posed import read_posed
 from ..io.colmap import ModelError
 from ..scene import Scene, csr
@@ -82,8 +82,8 @@ class Triangulated:
 
 def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_error=math.radians(2.0),
             min_parallax=math.radians(1.5), min_track_length=2, max_pairs=10, refine="angular",
-            max_reproj_error=4.0, features="sift", max_features=None, epipolar_px=2.0, ratio=None,
-            matcher="verified", workers=1, progress=None, cancelled=None) -> Triangulated:
+            max_reproj_error=4.0, features="sift", matches=None, max_features=None, epipolar_px=2.0,
+            ratio=None, matcher="verified", workers=1, progress=None, cancelled=None) -> Triangulated:
     """Match and triangulate the posed images of `scene` (its points are
     ignored): `images` a folder holding them by name, or one path per image
     row.
@@ -100,7 +100,13 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
     for (the workers are spawned and import the main module). Angles in
     radians; the other options as `retriangulate.compute` and
     `matching.match` take them. scene: a Scene, a `pycolmap.Reconstruction`
-    or a COLMAP model folder's path (its points ignored)."""
+    or a COLMAP model folder's path (its points ignored).
+
+    features: an OpenCV detector (sift, orb, akaze, brisk), or the path of
+    hloc's features.h5, with `matches` the path of its matches.h5 and
+    `pairs` given: hloc's keypoints and matches (`io.hloc`) instead of
+    angtri's own, verified against the poses (`_hloc_verified`), then
+    tracks and points as for angtri's own matches."""
     scene = colmap.as_scene(scene, points=False)
     refine = refine_mode(refine)
     if scene.num_images < 2:
@@ -130,40 +136,52 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
             raise ModelError(f"{unknown[0]!r} is not a posed image")
         pair_rows = sorted({(min(pos[a], pos[b]), max(pos[a], pos[b])) for a, b in pairs if a != b})
         how = f"{len(pair_rows)} pairs given"
+    from_hloc = hloc.is_h5(features)
+    if from_hloc != (matches is not None) or (from_hloc and pairs is None):
+        raise ModelError("hloc's files go together: --features FEATURES.h5 --matches MATCHES.h5 --pairs PAIRS.txt")
     own_features, own_matches = matching.cache_settings()
-    settings = dict(features=features, max_features=max_features, upsample_max=multiview.UPSAMPLE_MAX,
+    settings = dict(features=str(features), max_features=max_features, upsample_max=multiview.UPSAMPLE_MAX,
                     **own_features)
     match_settings = dict(settings, method=method, max_error=max_error, min_parallax=min_parallax,
                           epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, **own_matches)
-    with _stores(cache, settings, match_settings) as (fs, ms):
-        image_cache = multiview.ImageCache(scene, paths, fs)
-        t0 = time.perf_counter()
-        n_kp = multiview.extract(scene, image_cache, fs, features=features, max_features=max_features,
-                                 progress=progress, cancelled=cancelled, workers=workers)
-        timing["features"] = time.perf_counter() - t0
-        fs.read_only()   # for the pair stages' worker processes
-        with _pool.Workers(image_cache, workers) as pool:
+    stores = _hloc_stores(features, matches) if from_hloc else _stores(cache, settings, match_settings)
+    with stores as (fs, ms):
+        if from_hloc:
             t0 = time.perf_counter()
-            found = multiview.match_pairs(
-                scene, pair_rows, pool, ms, method=method, max_error=max_error, min_parallax=min_parallax,
-                epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, progress=progress, cancelled=cancelled)
+            n_kp, found, stages = _hloc_verified(scene, pair_rows, fs, ms, method=method, max_error=max_error,
+                                                 min_parallax=min_parallax, epipolar_px=epipolar_px,
+                                                 progress=progress, cancelled=cancelled)
             timing["match"] = time.perf_counter() - t0
-            checkpoint(cancelled)
-            # a match joins tracks where a third image's keypoint confirms it, or
-            # where it passes every stage of the matcher (the last ones needed
-            # only for what is not confirmed). Where the match graph outweighs a
-            # worker's cache, the idle workers go while it is built (a 300-frame
-            # 1080p video: 38 M matches, 380 MB; two workers held 870 MB) and
-            # start again for the verification (about a second)
-            t0 = time.perf_counter()
-            graph = 8 * sum(len(m[1]) for m in found) + 8 * sum(n_kp)   # third_view_confirmed's lists
-            if graph > _pool.WORKER_CACHE:
-                pool.close()   # idle, they would hold their caches while it is built; verify starts them again
             third = multiview.third_view_confirmed(n_kp, found)
-            multiview.verify_pairs(scene, found, third, pool, ms, method=method, max_error=max_error,
-                                   min_parallax=min_parallax, progress=progress, cancelled=cancelled)
-            timing["verify"] = time.perf_counter() - t0
-        stages = multiview.stage_counts(scene, pair_rows, ms)   # with the deferred checks' counts
+        else:
+            image_cache = multiview.ImageCache(scene, paths, fs)
+            t0 = time.perf_counter()
+            n_kp = multiview.extract(scene, image_cache, fs, features=features, max_features=max_features,
+                                     progress=progress, cancelled=cancelled, workers=workers)
+            timing["features"] = time.perf_counter() - t0
+            fs.read_only()   # for the pair stages' worker processes
+            with _pool.Workers(image_cache, workers) as pool:
+                t0 = time.perf_counter()
+                found = multiview.match_pairs(
+                    scene, pair_rows, pool, ms, method=method, max_error=max_error, min_parallax=min_parallax,
+                    epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, progress=progress, cancelled=cancelled)
+                timing["match"] = time.perf_counter() - t0
+                checkpoint(cancelled)
+                # a match joins tracks where a third image's keypoint confirms it, or
+                # where it passes every stage of the matcher (the last ones needed
+                # only for what is not confirmed). Where the match graph outweighs a
+                # worker's cache, the idle workers go while it is built (a 300-frame
+                # 1080p video: 38 M matches, 380 MB; two workers held 870 MB) and
+                # start again for the verification (about a second)
+                t0 = time.perf_counter()
+                graph = 8 * sum(len(m[1]) for m in found) + 8 * sum(n_kp)   # third_view_confirmed's lists
+                if graph > _pool.WORKER_CACHE:
+                    pool.close()   # idle, they would hold their caches while it is built; verify starts them again
+                third = multiview.third_view_confirmed(n_kp, found)
+                multiview.verify_pairs(scene, found, third, pool, ms, method=method, max_error=max_error,
+                                       min_parallax=min_parallax, progress=progress, cancelled=cancelled)
+                timing["verify"] = time.perf_counter() - t0
+            stages = multiview.stage_counts(scene, pair_rows, ms)   # with the deferred checks' counts
         t0 = time.perf_counter()
         with_kp = scene.with_keypoints([fs.get(name).xy for name in scene.names])
         # the verified flags as verify_pairs left them (the matches are as they were)
@@ -185,7 +203,9 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
                              refine=refine, max_reproj_error=max_reproj_error, min_track_length=min_track_length,
                              outlier_ratio=OUTLIER_RATIO if max_reproj_error is not None else None)
         rounds = _points_in_rounds(with_kp, n_kp, joins, progress, cancelled, timing, **track_options)
-        built, tr = _extended(with_kp, rounds, pair_rows, fs, progress, cancelled, timing,
+        # hloc's features without descriptors (dense matchers): no look for a track's keypoint elsewhere
+        extend = pair_rows if not from_hloc or fs.has_descriptors(scene.names) else []
+        built, tr = _extended(with_kp, rounds, extend, fs, progress, cancelled, timing,
                               radius_px=epipolar_px, **track_options)
         refused = rounds["refused"]
         del rounds
@@ -234,6 +254,62 @@ ROUNDS = 3   # tracks built again from the matches of the keypoints no point too
 # its image's median error, but for its track's two best (noise_ratio): each
 # image's weakest keypoints leave the model, their points stay.
 OUTLIER_RATIO = 3.0
+
+
+@contextmanager
+def _hloc_stores(features, matches):
+    """hloc's (features.h5, matches.h5), open read-only for the run."""
+    with hloc.HlocFeatures(features) as fs, hloc.HlocMatches(matches) as ms:
+        yield fs, ms
+
+
+def _hloc_verified(scene, pairs, features, matches, *, method, max_error, min_parallax, epipolar_px,
+                   max_px=1.0, progress=None, cancelled=None):
+    """hloc's matches of the image row pairs `pairs` checked against the
+    known poses as angtri's matcher checks its own (`matching.match`): a
+    match is kept where it triangulates within the discard rules (low
+    parallax allowed: a track's other views may give it) and within
+    `epipolar_px` of its point in both images, and counts as verified (it
+    may make a two-view point on its own) where it is also within
+    `max_px` and has depth support among the pair's others
+    (`matching.depth_support`). hloc's scores are not used: its matcher
+    already kept what it trusts. Returns (keypoints per image, found as
+    `multiview.match_pairs` gives it, stage counts)."""
+    from ..cameras import cam_rays, project
+    from ..twoview import Status, triangulate
+    xy, rays, n_kp = [], [], []
+    for k, name in enumerate(scene.names):
+        cam = scene.camera(k)
+        features.check_size(name, cam.width, cam.height)
+        xy.append(features.keypoints(name))
+        rays.append(cam_rays(cam, xy[-1]))
+        n_kp.append(len(xy[-1]))
+    stage = Stage(progress, cancelled, "checking hloc's matches", len(pairs))
+    found, stages = [], {"hloc_matches": 0, "triangulated": 0, "verified": 0}
+    for a, b in pairs:
+        i0, i1, _ = matches.get(scene.names[a], scene.names[b], n_kp[a], n_kp[b])
+        stages["hloc_matches"] += len(i0)
+        if len(i0) and np.linalg.norm(scene.centres[a] - scene.centres[b]) > 0:   # one centre: no triangulation
+            (Ra, ta), (Rb, tb) = scene.pose(a), scene.pose(b)
+            R = Rb @ Ra.T
+            t = tb - R @ ta
+            res = triangulate(rays[a][i0], rays[b][i1], R, t, method, max_error=max_error, min_parallax=min_parallax)
+            X0 = (res.points - t) @ R
+            e = np.fmax(np.linalg.norm(project(scene.camera(a), X0) - xy[a][i0], axis=1),
+                        np.linalg.norm(project(scene.camera(b), res.points) - xy[b][i1], axis=1))
+            keep = (res.valid | (res.status == Status.LOW_PARALLAX)) & (e < epipolar_px)
+            ver = keep & res.valid & (e < max_px)
+            k = np.flatnonzero(ver)
+            ver[k[~matching.depth_support(xy[a][i0[k]], np.linalg.norm(X0[k], axis=1))]] = False
+            order = np.flatnonzero(keep)
+            order = order[np.argsort(i0[order], kind="stable")]   # by keypoint of image 0, as the stores give them
+            if len(order):
+                found.append((a, i0[order], b, i1[order], res.errors[order].sum(1).astype(np.float32),
+                              ver[order]))
+            stages["triangulated"] += len(order)
+            stages["verified"] += int(ver.sum())
+        stage.step()
+    return n_kp, found, stages
 
 
 @contextmanager
@@ -556,7 +632,8 @@ def main(*, model, images=None, output, pairs=None, overwrite=False, normalised=
     sparse/0/ with PINHOLE cameras, `export.write_undistorted`)."""
     Stage(progress, cancelled, "reading model", 1)
     t0 = time.perf_counter()
-    inputs = (model, images, pairs, options.get("cache"))
+    inputs = (model, images, pairs, options.get("cache"), options.get("matches"),
+              options.get("features") if hloc.is_h5(options.get("features")) else None)
     export.check_target(output, overwrite, inputs)
     posed = read_posed(model, images)
     if normalised and posed.normalisation is None:

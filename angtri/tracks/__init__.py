@@ -34,30 +34,30 @@ TOO_SHORT = -1        # fewer than two observations
 FEW_INLIERS = -2      # fewer inliers than the minimum track length
 REPROJECTION = -3     # fewer than that once observations over the pixel bound are dropped
 UNVERIFIED = -4       # two views only, on a match that passed the matcher's geometry only (triangulate)
-NEARER = -5           # two views only, much nearer a camera than its neighbours in that image (`depth_outliers`)
+NEARER = -5           # much nearer a camera than its neighbours in that image (`depth_outliers`)
 TRACK_REASONS = {TOO_SHORT: "too_short", FEW_INLIERS: "few_inliers", REPROJECTION: "large_reprojection_error",
                  UNVERIFIED: "two_views_unverified", NEARER: "nearer_than_neighbours"}
-NEAR_RATIO = 0.5      # `depth_outliers`: nearer than this fraction of the neighbours' median distance
+NEAR_RATIO = 0.2      # `depth_outliers`: nearer than this fraction of the neighbours' median distance
 NEAR_NEIGHBOURS = 8   # the neighbours: the kept points nearest in the image, at least this many
 
 
 def depth_outliers(scene: Scene, result, *, ratio=NEAR_RATIO, k=NEAR_NEIGHBOURS):
-    """(T,) bool: the kept points only two views confirm (`n_confirmed`)
-    that one of those views sees much nearer than the points around it:
-    their distance from that camera is under `ratio` times the median
-    distance of the `k` other points whose inlier keypoints lie nearest in
-    the image (pixels). The floaters of a two-view point: a wrong match or
-    a point near the focus of expansion of a forward motion, with too
-    little parallax to place it, lands in front of the surface; a point on
-    a real surface has neighbours at its own depth. Distances, not depths
-    along the optical axis, so any camera model (fisheye, 360) is judged
-    alike. An image with no more than k inlier points is not judged."""
+    """(T,) bool: the kept points that one of their views sees much nearer
+    than the points around them: their distance from that camera is under
+    `ratio` times the median distance of the `k` other kept points whose
+    inlier keypoints lie nearest in that image (pixels). These are the
+    floaters of a splatting initialisation: a wrong match (repeated
+    texture, a point near the focus of expansion of a forward motion) that
+    the views still agree on lands in front of the surface, where a point
+    on a real surface has neighbours at its own depth. Mostly two-view
+    points, but not only: on the 302-frame street stand-in 22 of the 326
+    points within 0.5 m of a camera had three to five views. Distances, not
+    depths along the optical axis, so that any camera model (fisheye, 360)
+    is judged alike. An image with no more than k inlier points is not
+    judged."""
     from scipy.spatial import cKDTree
     T = len(result.kept)
-    two = result.kept & (result.n_confirmed == 2)
     out = np.zeros(T, bool)
-    if not two.any():
-        return out
     rows = np.flatnonzero(result.inlier)
     track, img = scene.track_of[rows], scene.track_image[rows]
     xy = scene.kp_xy[scene.kp_ptr[img] + scene.track_kp[rows]]
@@ -66,13 +66,11 @@ def depth_outliers(scene: Scene, result, *, ratio=NEAR_RATIO, k=NEAR_NEIGHBOURS)
     bounds = np.searchsorted(img[order], np.arange(scene.num_images + 1))
     for i in range(scene.num_images):
         r = order[bounds[i]:bounds[i + 1]]
-        q = np.flatnonzero(two[track[r]])
-        if len(r) <= k or not len(q):
+        if len(r) <= k:
             continue
-        _, nb = cKDTree(xy[r]).query(xy[r[q]], k + 1)
-        nb = nb[:, 1:]   # the point itself is its own nearest
-        near = dist[r[q]] < ratio * np.median(dist[r][nb], axis=1)
-        out[track[r[q[near]]]] = True
+        _, nb = cKDTree(xy[r]).query(xy[r], k + 1)
+        near = dist[r] < ratio * np.median(dist[r][nb[:, 1:]], axis=1)   # nb[:, 0]: the point itself
+        out[track[r[near]]] = True
     return out
 
 

@@ -204,3 +204,30 @@ def test_python_api_takes_and_gives_pycolmap_reconstructions(tmp_path):
     for bad in ({"cameras": {}}, 3, None):
         with pytest.raises(TypeError, match="expected an angtri Scene, a pycolmap.Reconstruction or the path"):
             angtri.retriangulate(bad)
+
+
+def test_undistort_needs_every_image(tmp_path):
+    """retriangulate --undistort: the model's images undistorted beside the
+    retriangulated model (the phone video's case is in test_triangulate);
+    without --images, or with an image missing, one line and nothing
+    written."""
+    import shutil
+    from tests.commands.test_triangulate import assert_undistorted
+    from tests.helpers import one_error_line
+    fx = FIXTURES / "multiview_fisheye"
+    model = tmp_path / "model"
+    res = angtri.triangulate_images(angtri.read_model(fx / "model", points=False), fx / "images",
+                                    pairs=[("view0.jpg", "view1.jpg"), ("view1.jpg", "view2.jpg")])
+    model.mkdir()
+    colmap.write_model(res.scene, model)
+    out = tmp_path / "out"
+    p = cli("retriangulate", model, "--images", fx / "images", "-o", out, "--undistort")
+    assert p.returncode == 0, p.stderr
+    assert_undistorted(out, pycolmap.Reconstruction(str(out / "sparse")))
+    p = cli("retriangulate", model, "-o", tmp_path / "a", "--undistort", "-q")
+    assert "--undistort needs --images" in one_error_line(p) and not (tmp_path / "a").exists()
+    imgs = tmp_path / "imgs"
+    shutil.copytree(fx / "images", imgs)
+    (imgs / "view2.jpg").unlink()
+    p = cli("retriangulate", model, "--images", imgs, "-o", tmp_path / "b", "--undistort", "-q")
+    assert "1 of the model's images are not under" in one_error_line(p) and not (tmp_path / "b").exists()

@@ -115,14 +115,16 @@ def test_phone_video_beats_colmaps_point_triangulator(realdata, tmp_path):
     """The shared phone video (71 blurred frames, its SfM's poses), defaults:
     at least 1.5x the 6,475 points COLMAP's point_triangulator builds on the
     same poses and images, at no more than its 0.809 px mean error, no
-    observation over 4 px, every error recomputed by pycolmap's projection."""
+    observation over 4 px, every error recomputed by pycolmap's projection;
+    with --undistort, undistorted/ as the reference 3DGS loader reads it."""
     d = realdata / "phone_beer_video_colmap"
     if not d.is_dir():
         pytest.skip("no phone video")
     out = tmp_path / "out"
-    p = run(d / "sparse" / "0", "--images", d / "images", "-o", out, "-q")
+    p = run(d / "sparse" / "0", "--images", d / "images", "-o", out, "-q", "--undistort")
     assert p.returncode == 0, p.stderr
     rec = pycolmap.Reconstruction(str(out / "sparse"))
+    assert assert_undistorted(out, rec) < 0.01   # the crop to valid pixels leaves a few at the border
     errs = []
     for q in rec.points3D.values():
         for el in q.track.elements:
@@ -132,6 +134,53 @@ def test_phone_video_beats_colmaps_point_triangulator(realdata, tmp_path):
     errs = np.array(errs)
     assert rec.num_points3D() >= 1.5 * 6475
     assert errs.mean() <= 0.809 and errs.max() <= 4.0
+
+
+def assert_undistorted(out, rec):
+    """out/undistorted/ as the reference 3DGS loader reads it: sparse/0 with
+    PINHOLE cameras only, each image at images/basename(name), the points
+    of `rec` (out/sparse) with their ids and coordinates, each observation
+    inside the undistorted image within COLMAP's 4 px of its point through
+    the undistorted camera. Returns the fraction outside (a fisheye's view
+    beyond the pinhole crop)."""
+    import os
+    und = pycolmap.Reconstruction(str(out / "undistorted" / "sparse" / "0"))
+    assert {c.model.name for c in und.cameras.values()} <= {"PINHOLE", "SIMPLE_PINHOLE"}
+    assert sorted(im.name for im in und.images.values()) == sorted(im.name for im in rec.images.values())
+    for im in und.images.values():
+        assert Path(os.path.join(out / "undistorted" / "images", os.path.basename(im.name))).is_file()
+    assert sorted(und.point3D_ids()) == sorted(rec.point3D_ids())
+    for i in rec.point3D_ids():
+        assert np.array_equal(und.points3D[i].xyz, rec.points3D[i].xyz)
+    errs, outside = [], 0
+    for q in und.points3D.values():
+        for el in q.track.elements:
+            im = und.images[el.image_id]
+            cam = und.cameras[im.camera_id]
+            uv = cam.img_from_cam(im.cam_from_world() * q.xyz)
+            if uv is None or not (0 <= uv[0] < cam.width and 0 <= uv[1] < cam.height):
+                outside += 1   # a fisheye's view beyond the pinhole crop
+            else:
+                errs.append(np.linalg.norm(uv - im.points2D[el.point2D_idx].xy))
+    assert len(errs) and np.max(errs) < 4.0
+    return outside / (outside + len(errs))
+
+
+def test_undistort_writes_what_pinhole_loaders_read(tmp_path):
+    """The fisheye walk with --undistort: undistorted/ holds pinhole
+    cameras, the images and the same points; a 360 camera, which has no
+    pinhole view, is one line before any work."""
+    fx = FIXTURES / "multiview_fisheye"
+    out = tmp_path / "out"
+    p = run(fx / "model", "--images", fx / "images", "-o", out, "--undistort")
+    assert p.returncode == 0, p.stderr
+    assert "undistorted/" in p.stdout
+    assert_undistorted(out, pycolmap.Reconstruction(str(out / "sparse")))
+    assert sorted(e.name for e in (out / "undistorted").iterdir()) == ["images", "sparse"]
+    eq = FIXTURES / "multiview_equirect"
+    p = run(eq / "model", "--images", eq / "images", "-o", tmp_path / "eq", "--undistort", "-q")
+    assert "EQUIRECTANGULAR cameras have no pinhole undistortion" in one_error_line(p)
+    assert not (tmp_path / "eq").exists()
 
 
 def _bad(tmp_path):
@@ -420,6 +469,59 @@ def test_normalised_needs_a_scale_mat(tmp_path):
     fx = FIXTURES / "multiview_pinhole"
     p = run(fx / "poses_bounds.npy", "-o", tmp_path / "o", "--normalised", "-q")
     assert "--normalised needs a NeuS/IDR cameras npz" in one_error_line(p) and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("scores", [True, False])
+def test_hloc_features_and_matches_give_angtris_model(tmp_path, scores):
+    """hloc's layout, written from angtri's own run (its features.h5 and
+    matches.h5 of the pinhole walk): keypoints in hloc's pixels with float16
+    descriptors, matches0 int16, half of the pairs stored in the other
+    order, with and without scores. The model from them is angtri's own
+    model: about as many points, on the same spots, on the room's walls."""
+    import h5py
+    from scipy.spatial import cKDTree
+    from tests.io.test_hloc import write_hloc_features, write_hloc_matches
+    fx = FIXTURES / "multiview_pinhole"
+    names = [f"view{k}.jpg" for k in range(4)]
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    pf = _pairs_file(tmp_path, "\n".join(f"{a} {b}" for a, b in pairs))
+    own = tmp_path / "own"
+    p = run(fx / "model", "--images", fx / "images", "--pairs", pf, "--cache", tmp_path / "cache", "-o", own, "-q")
+    assert p.returncode == 0, p.stderr
+    kp, desc, m = {}, {}, {}
+    with h5py.File(tmp_path / "cache" / "features.h5", "r") as f:
+        for n in names:
+            kp[n], desc[n] = f[n]["keypoints"][()], f[n]["descriptors"][()].astype(np.float32) / 255
+    with h5py.File(tmp_path / "cache" / "matches.h5", "r") as f:
+        for a, b in pairs:
+            mm = f[a][b]["matches0"][()]
+            i0 = np.flatnonzero(mm >= 0)
+            m[(a, b)] = (i0, mm[i0], f[a][b]["matching_scores0"][()][i0], len(kp[a]), len(kp[b]))
+    write_hloc_features(tmp_path / "feats-sift.h5", kp, desc, {n: (480, 360) for n in names})
+    write_hloc_matches(tmp_path / "matches-nn.h5", m, scores=scores, reverse=pairs[::2])
+    out = tmp_path / "hloc"
+    p = run(fx / "model", "--images", fx / "images", "--pairs", pf, "--features", tmp_path / "feats-sift.h5",
+            "--matches", tmp_path / "matches-nn.h5", "-o", out)
+    assert p.returncode == 0, p.stderr
+    a, b = _points_by_id(own / "sparse"), _points_by_id(out / "sparse")
+    assert 0.9 * len(a) <= len(b) <= 1.1 * len(a)
+    dist, _ = cKDTree(a).query(b)
+    assert np.median(dist) < 1e-4 * np.abs(a).max()
+    _, rel, _ = room_errors(fx, out)
+    assert np.median(rel) <= 0.005 and np.percentile(rel, 99) <= 0.05
+
+
+def test_hloc_files_go_together(tmp_path):
+    fx = FIXTURES / "multiview_pinhole"
+    pf = _pairs_file(tmp_path, "view0.jpg view1.jpg")
+    (tmp_path / "f.h5").write_bytes(b"")
+    for args, message in (((), "hloc's files go together"), (("--pairs", pf), "hloc's files go together"),
+                          (("--pairs", pf, "--matches", tmp_path / "m.h5"), "not an HDF5 file (hloc's features.h5)"),
+                          (("--features", "surf"), "must be one of sift, orb, akaze, brisk or hloc")):
+        extra = ("--features", tmp_path / "f.h5") if args[:1] != ("--features",) else ()
+        p = run(fx / "model", "--images", fx / "images", *extra, *args, "-o", tmp_path / "o", "-q")
+        assert p.returncode != 0 and message in p.stderr, p.stderr
+        assert not (tmp_path / "o").exists()
 
 
 def test_colmap_model_needs_images(tmp_path):

@@ -197,9 +197,9 @@ def test_noise_ratio_prunes_each_images_tail_but_keeps_its_points():
 
 def test_depth_outliers_are_the_two_view_floaters():
     """Three cameras before a wall 10 m off, its points seen by all three or
-    by two; two-view points placed along the rays of wall points, at 1 m
-    (floaters) and at 0.8 of the wall's distance (a plausible relief): only
-    the floaters are flagged, and never a point three views confirm."""
+    by two; points placed along the rays of wall points at 1 m (floaters,
+    seen by two views or three) and at 0.8 or 0.3 of the wall's distance
+    (relief, nearer objects): only the floaters are flagged."""
     from types import SimpleNamespace
 
     from angtri.cameras import project
@@ -211,11 +211,15 @@ def test_depth_outliers_are_the_two_view_floaters():
     poses = [look_at(np.array([x, 0.0, 0.0]), np.array([x, 0.0, 10.0])) for x in (-0.5, 0.0, 0.5)]
     wall = np.column_stack([rng.uniform(-4, 4, 600), rng.uniform(-3, 3, 600), np.full(600, 10.0)])
     C1 = -poses[1][0].T @ poses[1][1]
-    kind = rng.choice(["three", "two", "floater", "relief"], len(wall), p=[0.55, 0.25, 0.1, 0.1])
+    kind = rng.choice(["three", "two", "floater", "floater3", "relief", "object"], len(wall),
+                      p=[0.5, 0.25, 0.06, 0.04, 0.1, 0.05])
     X = wall.copy()
-    X[kind == "floater"] = C1 + (wall[kind == "floater"] - C1) / 10.0        # 1 m from camera 1
+    floater = np.isin(kind, ["floater", "floater3"])
+    X[floater] = C1 + (wall[floater] - C1) / 10.0        # 1 m from camera 1
     X[kind == "relief"] = C1 + 0.8 * (wall[kind == "relief"] - C1)
-    views = [(0, 1, 2) if k == "three" else (1, 2) for k in kind]
+    obj = (kind == "object") | ((np.abs(wall[:, 0] - 2) < 0.8) & (np.abs(wall[:, 1]) < 0.8) & (kind != "floater"))
+    X[obj] = C1 + 0.3 * (wall[obj] - C1)                # a box 3 m off, seen over the wall
+    views = [(0, 1, 2) if k in ("three", "floater3") else (1, 2) for k in kind]
     kps, seen = [[], [], []], [[] for _ in X]   # keypoints per image; (image, keypoint) per point
     for c, (R, t) in enumerate(poses):
         xy = project(cam, X @ R.T + t)
@@ -234,9 +238,10 @@ def test_depth_outliers_are_the_two_view_floaters():
     result = SimpleNamespace(kept=np.ones(len(X), bool), n_confirmed=n, inlier=np.ones(len(obs_img), bool),
                              points=X)
     flagged = depth_outliers(scene, result)
-    assert flagged[kind == "floater"].all()
-    assert not flagged[kind != "floater"].any()
+    truth = floater & ~obj
+    assert flagged[truth].all() and truth.sum() >= 40
+    assert not flagged[~truth].any() and obj.sum() >= 40
     # a dropped track is no neighbour and is not judged
-    result.kept[kind == "floater"] = False
+    result.kept[truth] = False
     result.inlier &= result.kept[scene.track_of]
     assert not depth_outliers(scene, result).any()
