@@ -22,7 +22,9 @@ $(STAMP): pyproject.toml
 install-test: $(TEST_STAMP)
 
 # the tests' extra: pytest, hypothesis, and Open3D and trimesh to read the
-# PLY files back (Open3D needs the system's libusb-1.0)
+# PLY files back (Open3D needs the system's libusb-1.0); Debian's chromium
+# loads report.html's 3-D view in a real headless browser (that test skips
+# without it)
 $(TEST_STAMP): $(STAMP)
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
 	  if [ "$$(id -u)" = 0 ]; then \
@@ -30,6 +32,14 @@ $(TEST_STAMP): $(STAMP)
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
 	  else \
 	    echo "Open3D needs libusb-1.0-0: run 'sudo apt-get install -y libusb-1.0-0', then make again"; exit 1; \
+	  fi; \
+	fi
+	@if ! command -v chromium >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing chromium (the tests load report.html in it, headless)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	  else \
+	    echo "note: without chromium ('sudo apt-get install -y chromium') the report's browser test skips"; \
 	  fi; \
 	fi
 	$(BIN)/python -m pip install -q -e '.[test]'

@@ -374,21 +374,6 @@ def scatter_svg(x, y, title, xlabel, ylabel, colour=None, colour_label=None, max
     return _frame(title, xlabel, ("log10 " if logy else "") + ylabel, xl, yl, body, "; ".join(notes))
 
 
-def cloud_views(X, value, label):
-    """Top and side views of a point cloud along its principal axes."""
-    X = np.asarray(X, float)
-    ok = np.isfinite(X).all(1)
-    if ok.sum() < 3:
-        return []
-    c = np.median(X[ok], 0)
-    _, _, Vt = np.linalg.svd(X[ok][:5000] - c, full_matrices=False)
-    P = (X - c) @ Vt.T
-    return [scatter_svg(P[:, 0], P[:, 1], "Cloud, top view (principal axes 1-2)", "axis 1", "axis 2", value,
-                        label, equal=True),
-            scatter_svg(P[:, 0], P[:, 2], "Cloud, side view (principal axes 1-3)", "axis 1", "axis 3", value,
-                        label, equal=True)]
-
-
 @njit(cache=True, parallel=True)
 def _mean_depths(X, ptr, image, rows, C, out):
     for k in prange(len(ptr) - 1):
@@ -470,8 +455,9 @@ def run_rows(run):
             ("command line", run["command_line"] or "(Python API)"), ("options", opts)]
 
 
-def write_html(path, title, summary_rows, stat_rows, figures, tables=(), extra_images=(), run=None):
-    """One self-contained page: run, summary, statistics, SVG figures, tables
+def write_html(path, title, summary_rows, stat_rows, figures, tables=(), extra_images=(), run=None, view=""):
+    """One self-contained page: run, summary, the 3-D view (`view`, an HTML
+    fragment of `view3d.cloud_view`), statistics, SVG figures, tables
     (heading, header, rows) and JPEG images (base64)."""
     imgs = "".join(f'<img src="data:image/jpeg;base64,{b}" alt="{_esc(alt)}">' for alt, b in extra_images)
     stat_table = _table([(k, _fmt(s, u)) for k, s, u in stat_rows])
@@ -482,7 +468,7 @@ def write_html(path, title, summary_rows, stat_rows, figures, tables=(), extra_i
 th,td{{border:1px solid #ccc;padding:4px 10px;text-align:left}}th{{background:#f4f4f4}}
 table.grid td{{text-align:right}}svg{{margin:6px;border:1px solid #eee;background:#fff}}
 img{{margin:6px;border:1px solid #eee;max-width:100%}}</style></head><body>
-<h1>{_esc(title)}</h1>{run_html}<h2>Summary</h2>{_table(summary_rows)}<h2>Errors</h2>{stat_table}
+<h1>{_esc(title)}</h1>{('<h2>Cloud and cameras</h2>' + view) if view else ''}{run_html}<h2>Summary</h2>{_table(summary_rows)}<h2>Errors</h2>{stat_table}
 {('<h2>Images</h2><div>' + imgs + '</div>') if imgs else ''}
 <h2>Plots</h2><div>{''.join(figures)}</div>{tables_html}</body></html>"""
     with open(path, "w") as f:

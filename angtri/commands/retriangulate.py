@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import export, images as _images, report
+from .. import export, images as _images, report, view3d
 from ..cameras import reprojection_errors, track_rays
 from ..control import Stage, checkpoint
 from ..io import colmap
@@ -240,7 +240,7 @@ def _report_page(result, rep, path):
                  ("distance moved from the input point", rep["moved"], "(model units)")]
     mean_px = s.error
     depth = report.mean_depths(inp, np.nan_to_num(tr.points), tr.inlier)[kept]
-    figs = report.cloud_views(s.xyz, mean_px, "mean reprojection error (px)") + [
+    figs = [
         report.hist_svg([("input", result.input_angular * DEG), ("ours (inliers)", tr.errors[tr.inlier] * DEG)],
                         "Angular error", "degrees"),
         report.hist_svg([("input", result.input_reproj), ("ours (inliers)", result.reproj[tr.inlier])],
@@ -257,7 +257,7 @@ def _report_page(result, rep, path):
     ]
     table = report.per_image_table(inp, tr.inlier, result.reproj, tr.errors)
     report.write_html(path, f"angtri retriangulate — {rep['method']}", rows, stat_rows, figs, [table],
-                      run=rep["run"])
+                      run=rep["run"], view=view3d.cloud_view(s.xyz, s.rgb, s.error, s))
 
 
 def main(*, model, output, overwrite=False, undistort=False, progress=None, cancelled=None,

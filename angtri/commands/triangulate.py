@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import _pool, export, images as _images, matching, multiview, report
+from .. import _pool, export, images as _images, matching, multiview, report, view3d
 from ..cameras import track_rays
 from ..control import Stage, checkpoint
 from ..io import colmap, h5, hloc, nerfstudio
@@ -607,7 +607,7 @@ def _report_page(result, rep, path):
             ("total time", f"{sum(v for k, v in result.timing_s.items() if '.' not in k):.1f} s")]
     stat_rows = [("angular error (inliers)", rep["angular_error_deg"], "°"),
                  ("reprojection error (inliers)", rep["reprojection_error_px"], "px")]
-    figs = report.cloud_views(s.xyz, s.error, "mean reprojection error (px)") + [
+    figs = [
         report.hist_svg([("built", b.track_lengths), ("kept (inliers)", s.track_lengths)], "Track length",
                         "observations", integer=True),
         report.hist_svg([("inliers", result.reproj[tr.inlier])], "Reprojection error", "pixels"),
@@ -615,7 +615,8 @@ def _report_page(result, rep, path):
                            "parallax of the winning pair (degrees)", "mean reprojection error (px)", logy=True),
         report.bars_svg(c["discarded"], "Discarded tracks", "nothing discarded")]
     table = report.per_image_table(b, tr.inlier, result.reproj, tr.errors)
-    report.write_html(path, f"angtri triangulate — {rep['method']}", rows, stat_rows, figs, [table], run=rep["run"])
+    report.write_html(path, f"angtri triangulate — {rep['method']}", rows, stat_rows, figs, [table], run=rep["run"],
+                      view=view3d.cloud_view(s.xyz, s.rgb, s.error, s))
 
 
 def main(*, model, images=None, output, pairs=None, overwrite=False, normalised=False, undistort=False,
