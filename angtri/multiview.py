@@ -18,8 +18,7 @@ from .cameras import _closed_form, _closed_pixel, cam_rays, project
 from .control import Stage
 from .io.colmap import ModelError
 
-ALL_PAIRS_UP_TO = 20      # images: every pair is matched up to this many
-PAIRS_PER_IMAGE = 20      # beyond it, each image's best-overlapping partners
+from .pairs import ALL_PAIRS_UP_TO, PAIRS_PER_IMAGE  # noqa: E402  (the pair step's rule, defined there)
 
 
 # --- which pairs to match ------------------------------------------------------------
@@ -78,19 +77,28 @@ def _seen_closed(distorted, p, width, height, R, t, samples, per, out):
 
 
 def select_pairs(scene):
-    """Image row pairs (a < b) to match, chosen from the poses, and how."""
+    """Image row pairs (a < b) to match, chosen from the poses, and how
+    (`angtri.pairs.select`)."""
+    from .pairs import select
+    return select(scene)
+
+
+def dense_pairs(scene):
+    """The dense rule `pairs.select` stands for: `view_overlap` over all n x n
+    pairs, each image's PAIRS_PER_IMAGE best (the reference of the tests
+    and benchmarks; n^2 time and memory)."""
     cams = [scene.camera(k) for k in range(scene.num_images)]
     poses = [scene.pose(k) for k in range(scene.num_images)]
     n = len(cams)
     if n <= ALL_PAIRS_UP_TO:
-        return list(itertools.combinations(range(n), 2)), f"all {n * (n - 1) // 2} pairs"
+        return list(itertools.combinations(range(n), 2))
     ov = view_overlap(cams, poses)
     keep = set()
     for i in range(n):
-        for j in np.argsort(-ov[i])[:PAIRS_PER_IMAGE]:
+        for j in np.argsort(-ov[i], kind="stable")[:PAIRS_PER_IMAGE]:
             if ov[i, j] > 0 and i != j:
                 keep.add((min(i, j), int(max(i, j))))
-    return sorted(keep), f"{len(keep)} pairs by view overlap (up to {PAIRS_PER_IMAGE} per image)"
+    return sorted(keep)
 
 
 def read_pairs(path, names):

@@ -30,6 +30,13 @@ def main():
     xy, J, e = rng.uniform(10, 30, (8, 2)), np.broadcast_to(np.eye(2), (8, 2, 2)), np.tile([1.0, 0.0], (8, 1))
     for g in (rng.integers(0, 255, (40, 40)).astype(np.uint8), rng.uniform(0, 255, (40, 40)).astype(np.float32)):
         matching.dense_check(g, g, xy, xy, J, e, e)   # images SIFT took as they are, and enlarged ones
+    from angtri import pairs   # the pair step's fused overlap kernel, on a walk of 24 frames
+    cam = synthetic.camera("PINHOLE", 640, 480, [500.0, 500.0, 320.0, 240.0])
+    walk = [synthetic.look_at(np.array([0.1 * k, 0, 0]), np.array([0.1 * k, 0, 5.0])) for k in range(24)]
+    from angtri.scene import Scene, quaternion_from_rotation
+    pairs.select(Scene.from_poses({1: cam}, np.arange(1, 25), [f"{k}.jpg" for k in range(24)], [1] * 24,
+                                  quaternion_from_rotation(np.array([R for R, _ in walk])),
+                                  np.array([t for _, t in walk])))
     for method in angtri.METHODS:
         for refine in ("angular", "reprojection", "none"):
             scene, _ = synthetic.synthetic_model("pinhole", n_points=30, n_images=3)

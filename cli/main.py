@@ -233,6 +233,24 @@ def build_parser():
     _matcher_options(m, hloc=True)
     m.set_defaults(func=_triangulate)
 
+    pp = sub.add_parser("pairs", help="which image pairs to match, from the poses alone (hloc's pairs file)",
+                        description="Choose the image pairs to match from the poses alone (no image is "
+                        "read): every pair up to 20 images; beyond, each image's --per-image partners "
+                        "whose views overlap its own most, tested among its nearest cameras, the cameras "
+                        "near what it looks at and, for a numbered sequence of names, its neighbours in "
+                        "that order (time and memory grow with the images, not their square). Writes "
+                        "hloc's pairs file (`name0 name1` a line) for `angtri triangulate --pairs`, hloc's "
+                        "match_features or COLMAP's matches_importer.")
+    pp.add_argument("model", metavar="MODEL", help="posed images in any format `triangulate` reads (a "
+                    "COLMAP model needs no --images here)")
+    pp.add_argument("-o", "--output", required=True, metavar="FILE", help="the pairs file to write")
+    pp.add_argument("--images", metavar="DIR", help="as for triangulate (the other formats' image folder)")
+    pp.add_argument("--per-image", type=_positive_int, default=20, metavar="N",
+                    help="partners each image keeps (default: 20)")
+    pp.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
+    pp.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
+    pp.set_defaults(func=_pairs)
+
     e = sub.add_parser("evaluate", help="reproduce the paper's evaluation (Tables 2 and 3, Fig. 5)",
                        description="Run the synthetic protocol of Lee & Civera Sec. 9 (3 camera "
                        "configurations x 8 distances x 5 noise levels, 2,500 points per cloud) and the real "
@@ -300,6 +318,13 @@ def _triangulate(a, run):
     extra += ", undistorted/" if a.undistort else ""
     return triangulate.summary(res) + [_timing(res.timing_s),
                                        f"wrote {a.output}/sparse/, points.ply, report.json, report.html{extra}"]
+
+
+def _pairs(a, run):
+    from ..commands import pairs
+    res = pairs.main(model=a.model, output=a.output, images=a.images, per_image=a.per_image,
+                     overwrite=a.overwrite, **run)
+    return pairs.summary(res) + [_timing(res.timing_s), f"wrote {a.output}"]
 
 
 def _evaluate(a, run):

@@ -105,7 +105,7 @@ def test_writes_whole_outputs_that_other_tools_read(tmp_path, kind):
         reprojection_errors(colmap.read_model(out / "sparse"))
     assert e.max() <= 4.0 + 1e-9
     html = (out / "report.html").read_text()
-    assert html.count("<svg") >= 8 and "Per image" in html
+    assert html.count("<svg") >= 6 and "Per image" in html and '<div id="view3d"' in html
 
 
 def test_method_refine_and_pixel_bound_options_change_the_result(tmp_path):

@@ -97,3 +97,51 @@ def test_bad_files_are_one_line_errors(tmp_path, edits, message):
     with pytest.raises(ModelError, match=message) as e:
         neus.read_neus(path)
     assert "\n" not in str(e.value) and str(path) in str(e.value)
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_real_capture_as_neus_gives_the_colmap_points(realdata, tmp_path):
+    """Fountain-P11's ground-truth cameras (Strecha's K, R, C: pixel centres
+    at whole numbers, as NeuS/IDR count them) written as a NeuS/IDR capture
+    (world_mat_i = K [R | t] scaled per image, image/ beside it) and as a
+    COLMAP model (K plus half a pixel): the same cameras and poses, and the
+    same points from three of its real 3072x2048 photographs."""
+    from angtri.scene import Camera, Scene, quaternion_from_rotation
+    from angtri.io import colmap
+    from tests.commands.test_pair import _fountain_camera
+    from tests.commands.test_triangulate import _points_by_id, run
+    d = realdata / "strecha_fountain-P11"
+    if not d.is_dir():
+        pytest.skip("no Fountain-P11")
+    frames = [3, 4, 5]
+    (tmp_path / "cap" / "image").mkdir(parents=True)
+    mats, cams, R, t = {}, {}, [], []
+    for k, i in enumerate(frames):
+        K, Ri, ti = _fountain_camera(d, i)
+        shutil.copy(d / "images" / f"{i:04d}.jpg", tmp_path / "cap" / "image" / f"{i:04d}.jpg")
+        P = np.eye(4)
+        P[:3] = (0.5 + k) * K @ np.c_[Ri, ti]
+        mats[f"world_mat_{k}"], mats[f"scale_mat_{k}"] = P, np.diag([4.0, 4.0, 4.0, 1.0])
+        cams[k + 1] = Camera(k + 1, "PINHOLE", 3072, 2048, np.array([K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]))
+        R.append(Ri)
+        t.append(ti)
+    np.savez(tmp_path / "cap" / "cameras_sphere.npz", **mats)
+    model = tmp_path / "model"
+    model.mkdir()
+    names = [f"{i:04d}.jpg" for i in frames]
+    ref = Scene.from_poses(cams, [1, 2, 3], names, [1, 2, 3], quaternion_from_rotation(np.array(R)), np.array(t))
+    colmap.write_model(ref, model)
+    scene, files, notes, norm = neus.read_neus(tmp_path / "cap")
+    for k in range(3):
+        np.testing.assert_allclose(scene.camera(k).params, ref.camera(k).params, rtol=1e-9)
+        np.testing.assert_allclose(scene.pose(k)[0], ref.pose(k)[0], atol=1e-9)
+        c, c0 = -scene.pose(k)[0].T @ scene.pose(k)[1], -ref.pose(k)[0].T @ ref.pose(k)[1]
+        assert np.linalg.norm(c - c0) <= 1e-6 * np.linalg.norm(c0)
+    a_out, b_out = tmp_path / "a", tmp_path / "b"
+    assert run(model, "--images", tmp_path / "cap" / "image", "-o", a_out, "-q").returncode == 0
+    assert run(tmp_path / "cap", "-o", b_out, "-q").returncode == 0
+    a, b = _points_by_id(a_out / "sparse"), _points_by_id(b_out / "sparse")
+    assert len(a) >= 5000 and abs(len(a) - len(b)) <= 0.001 * len(a)
+    if len(a) == len(b):
+        assert np.abs(a - b).max() <= 1e-5 * np.abs(a).max()
