@@ -11,11 +11,13 @@ OUT ?= out
 
 install: $(STAMP)
 
-# the package and what it imports, and numba's compiled kernels
+# the package and what it imports, Dask's distributed (`triangulate
+# --scheduler`; its `dask scheduler` and `dask worker` commands), and numba's
+# compiled kernels
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e .
+	$(BIN)/python -m pip install -q -e '.[dask]'
 	$(BIN)/python -m angtri.warmup
 	@touch $@
 
@@ -42,7 +44,7 @@ $(TEST_STAMP): $(STAMP)
 	    echo "note: without chromium ('sudo apt-get install -y chromium') the report's browser test skips"; \
 	  fi; \
 	fi
-	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m pip install -q -e '.[test,dask]'
 	@touch $@
 
 test: install-test

@@ -467,7 +467,7 @@ def _detect_rows(context, rows, *, threads, features, max_features):
 
 
 def extract(scene, images: ImageCache, store, *, features="sift", max_features=None, progress=None,
-            cancelled=None, workers=1):
+            cancelled=None, workers=1, client=None):
     """Features of every image row of `scene` into `store` (an
     `io.h5.FeatureStore`), those it already holds skipped, on max(workers,
     2) threads (OpenCV's detectors release the GIL; two SIFT processes on
@@ -479,9 +479,22 @@ def extract(scene, images: ImageCache, store, *, features="sift", max_features=N
     71 frames) goes back to the system before the pair stages.
     max_features: keypoints per image (default: SIFT's
     `matching.keypoint_budget` of its size, the others' 8192). Returns the
-    number of keypoints per row."""
+    number of keypoints per row. client: a `distributed.Client`: one task
+    an image on its cluster instead (`_dask.DaskWorkers`)."""
     from functools import partial
     from . import _pool
+    if client is not None:
+        from ._dask import DaskWorkers
+        stage = Stage(progress, cancelled, "features", scene.num_images)
+        todo = [row for row, name in enumerate(scene.names) if name not in store]
+        stage.done = scene.num_images - len(todo)
+        fn = partial(_detect, features=features, max_features=max_features)
+        with DaskWorkers(images, None, features=False, client=client) as pool:
+            for row, (f, size) in zip(todo, pool.map(fn, todo, None, chunksize=1)):
+                store.put(scene.names[row], f, size)
+                stage.step()
+        store.flush()
+        return [store.count(name) for name in scene.names]
     largest = max(matching.sift_bytes(c.width, c.height, UPSAMPLE_MAX) for c in scene.cameras.values())
     threads = int(max(1, min(max(workers, 2), FEATURE_MEMORY // largest)))
     fn = partial(_detect_rows, threads=threads, features=features, max_features=max_features)

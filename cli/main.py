@@ -225,6 +225,11 @@ def build_parser():
     m.add_argument("--workers", type=_positive_int, default=_cores(), metavar="N",
                    help=f"processes for matching and checking the pairs, threads for the features "
                    f"(default: the cores this process may use, {_cores()})")
+    m.add_argument("--scheduler", metavar="ADDRESS", default=os.environ.get("DASK_SCHEDULER_ADDRESS"),
+                   help="a Dask scheduler (`dask scheduler`; tcp:// or tls:// as Dask takes them): the "
+                   "features and the pair stages run on its workers, which must read the images and "
+                   "--cache (required) at the same paths (default: $DASK_SCHEDULER_ADDRESS, else this "
+                   "machine's --workers)")
     _output_options(m)
     _method_options(m, "an observation", " of a pair")
     m.add_argument("--min-track-length", type=_positive_int, default=2, metavar="N",
@@ -310,7 +315,8 @@ def _cores():
 def _triangulate(a, run):
     from ..commands import triangulate
     res = triangulate.main(model=a.model, images=a.images, output=a.output, pairs=a.pairs, cache=a.cache,
-                           workers=a.workers, normalised=a.normalised, undistort=a.undistort, matches=a.matches,
+                           workers=a.workers, scheduler=a.scheduler, normalised=a.normalised,
+                           undistort=a.undistort, matches=a.matches,
                            overwrite=a.overwrite, min_track_length=a.min_track_length, **_angles(a),
                            **_tracks(a), **_matching(a), **run)
     extra = ", sparse_pc.ply, transforms.json" if res.options.get("poses") == "transforms" else ""

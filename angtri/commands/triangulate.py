@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import _pool, export, images as _images, matching, multiview, report, view3d
+from .. import _dask, _pool, export, images as _images, matching, multiview, report, view3d
 from ..cameras import track_rays
 from ..control import Stage, checkpoint
 from ..io import colmap, h5, hloc, nerfstudio
@@ -83,7 +83,8 @@ class Triangulated:
 def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_error=math.radians(2.0),
             min_parallax=math.radians(1.5), min_track_length=2, max_pairs=10, refine="angular",
             max_reproj_error=4.0, features="sift", matches=None, max_features=None, epipolar_px=2.0,
-            ratio=None, matcher="verified", workers=1, progress=None, cancelled=None) -> Triangulated:
+            ratio=None, matcher="verified", workers=1, scheduler=None, progress=None,
+            cancelled=None) -> Triangulated:
     """Match and triangulate the posed images of `scene` (its points are
     ignored): `images` a folder holding them by name, or one path per image
     row.
@@ -106,7 +107,14 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
     hloc's features.h5, with `matches` the path of its matches.h5 and
     `pairs` given: hloc's keypoints and matches (`io.hloc`) instead of
     angtri's own, verified against the poses (`_hloc_verified`), then
-    tracks and points as for angtri's own matches."""
+    tracks and points as for angtri's own matches.
+
+    scheduler: the address of a Dask scheduler (`dask scheduler`): the
+    features (one task an image) and the pair stages (matching, the
+    deferred checks) run on its workers (`_dask.DaskWorkers`), which read
+    the images and `cache` (required: a folder they share) at the paths
+    given here; the tracks and points are built here. The same model as
+    without it."""
     scene = colmap.as_scene(scene, points=False)
     refine = refine_mode(refine)
     if scene.num_images < 2:
@@ -144,8 +152,11 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
                     **own_features)
     match_settings = dict(settings, method=method, max_error=max_error, min_parallax=min_parallax,
                           epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, **own_matches)
+    if scheduler is not None and cache is None and not from_hloc:
+        raise ModelError("a Dask cluster (--scheduler) needs --cache DIR: a folder its workers share, for "
+                         "features.h5")
     stores = _hloc_stores(features, matches) if from_hloc else _stores(cache, settings, match_settings)
-    with stores as (fs, ms):
+    with stores as (fs, ms), _client(scheduler) as client:
         if from_hloc:
             t0 = time.perf_counter()
             n_kp, found, stages = _hloc_verified(scene, pair_rows, fs, ms, method=method, max_error=max_error,
@@ -157,10 +168,11 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
             image_cache = multiview.ImageCache(scene, paths, fs)
             t0 = time.perf_counter()
             n_kp = multiview.extract(scene, image_cache, fs, features=features, max_features=max_features,
-                                     progress=progress, cancelled=cancelled, workers=workers)
+                                     progress=progress, cancelled=cancelled, workers=workers, client=client)
             timing["features"] = time.perf_counter() - t0
             fs.read_only()   # for the pair stages' worker processes
-            with _pool.Workers(image_cache, workers) as pool:
+            with (_pool.Workers(image_cache, workers) if client is None else
+                  _dask.DaskWorkers(image_cache, None, client=client)) as pool:
                 t0 = time.perf_counter()
                 found = multiview.match_pairs(
                     scene, pair_rows, pool, ms, method=method, max_error=max_error, min_parallax=min_parallax,
@@ -234,7 +246,7 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
     options = dict(method=method, max_error=max_error, min_parallax=min_parallax,
                    min_track_length=min_track_length, max_pairs=max_pairs, refine=refine,
                    max_reproj_error=max_reproj_error, features=features, max_features=max_features,
-                   epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, workers=workers,
+                   epipolar_px=epipolar_px, ratio=ratio, matcher=matcher, workers=workers, scheduler=scheduler,
                    images=str(images) if isinstance(images, (str, os.PathLike)) else _folder_of(paths),
                    cache=None if cache is None else str(cache))
     return Triangulated(scene, built, out, tr, reproj, mean_ang[kept], tr.parallax[kept], pair_rows, how,
@@ -254,6 +266,28 @@ ROUNDS = 3   # tracks built again from the matches of the keypoints no point too
 # its image's median error, but for its track's two best (noise_ratio): each
 # image's weakest keypoints leave the model, their points stay.
 OUTLIER_RATIO = 3.0
+
+
+@contextmanager
+def _client(scheduler):
+    """A `distributed.Client` of the Dask scheduler at `scheduler` for the
+    run (None without one); a one-line error where it cannot be reached."""
+    if scheduler is None:
+        yield None
+        return
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ModelError("--scheduler needs Dask's distributed (make install installs it; or pip install "
+                         "'angtri[dask]')") from None
+    try:
+        client = Client(scheduler, set_as_default=False, timeout="20s")
+    except (OSError, TimeoutError, ValueError) as e:
+        raise ModelError(f"{scheduler}: no Dask scheduler there ({e.__class__.__name__}: {e})") from None
+    try:
+        yield client
+    finally:
+        client.close()
 
 
 @contextmanager

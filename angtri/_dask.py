@@ -1,0 +1,120 @@
+"""The map steps on a Dask cluster (`dask.distributed`): `_pool.Workers`' interface over a Client.
+
+    with DaskWorkers(images, "tcp://10.0.0.1:8786") as pool:
+        for out in pool.map(fn, items, stage): ...
+
+Dask is the engine: its scheduler places the tasks, a worker that dies
+costs only the tasks it held (the scheduler runs them again elsewhere),
+and its security (`tls://` addresses, its configuration) is as Dask
+documents it; angtri opens no port and takes no credentials of its own.
+
+Each task is a chunk of items run by fn(context, item) as on a local
+worker: context is (scene, ImageCache) made once per worker process and
+run (the scene's cameras, poses and names travel once to every worker;
+the images and features.h5 are read from the paths the client gives, so
+every worker must see them at the same paths: a shared file system). The
+client gets the results back in order, so a run gives the same model on a
+cluster as here.
+"""
+import os
+import threading
+import uuid
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+_contexts = {}             # in a worker process: run token -> (scene, ImageCache)
+_lock = threading.Lock()   # one task at a time in a worker process: numba's
+                           # default threading layer takes one caller at a time
+
+
+def _context(token, scene, paths, features_path):
+    from . import _pool
+    from .io.h5 import FeatureStore
+    from .multiview import ImageCache
+    with _lock:
+        if token not in _contexts:
+            for old in list(_contexts):   # one run's context kept: an earlier run's store closed
+                store = _contexts.pop(old)[1].store
+                if store is not None:
+                    store.close()
+            store = FeatureStore.reader(features_path) if features_path is not None else None
+            _contexts[token] = (scene, ImageCache(scene, paths, store, _pool.WORKER_CACHE, _pool.WORKER_ROWS))
+        return _contexts[token]
+
+
+def _run_chunk(fn, token, scene, paths, features_path, items):
+    """fn(context, item) of each item, on one thread (numba's and OpenCV's
+    threads set to one while it runs, and put back: the workers are the
+    parallelism, as `_pool`'s)."""
+    import cv2
+    import numba
+    ctx = _context(token, scene, paths, features_path)
+    with _lock:
+        threads, cv_threads = numba.get_num_threads(), cv2.getNumThreads()
+        numba.set_num_threads(1)
+        cv2.setNumThreads(1)
+        try:
+            return [fn(ctx, item) for item in items]
+        finally:
+            numba.set_num_threads(threads)
+            cv2.setNumThreads(cv_threads)
+
+
+class DaskWorkers:
+    """`_pool.Workers`' interface on the Dask cluster at `address` (a
+    scheduler's address, e.g. tcp://host:8786 or tls://...), over `images`
+    (an ImageCache whose paths, and with features=True its feature store's
+    file, the workers can read). Leaving it closes the client (the cluster
+    stays up)."""
+
+    def __init__(self, images, address, *, features=True, client=None):
+        from distributed import Client
+        self.images, self.features = images, features
+        self.client = client if client is not None else Client(address, set_as_default=False)
+        self.own = client is None
+        self.token = uuid.uuid4().hex
+        self.here = False
+        scene = images.scene
+        scene = scene.with_keypoints([np.empty((0, 2))] * scene.num_images)
+        self.scene = self.client.scatter(scene, broadcast=True, hash=False)
+        # absolute: a worker runs in a folder of its own
+        self.paths = self.client.scatter({k: Path(os.path.abspath(p)) for k, p in images.paths.items()},
+                                         broadcast=True, hash=False)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        """The client closed where this made it; the cluster's workers are
+        the user's and stay (so a `close` between stages, which lets local
+        workers go, changes nothing here)."""
+        if self.own and self.client is not None:
+            self.client.close()
+            self.client = None
+
+    def map(self, fn, items, stage=None, chunksize=4):
+        """fn(context, item) for each of `items`, yielded in order, each
+        result stepping `stage`; as `_pool.Workers.map`."""
+        items = list(items)
+        store = (os.path.abspath(self.images.store.path) if self.features and self.images.store is not None
+                 else None)
+        futures = deque(self.client.submit(_run_chunk, fn, self.token, self.scene, self.paths, store,
+                                           items[k:k + chunksize], pure=False)
+                        for k in range(0, len(items), chunksize))
+        try:
+            while futures:
+                f = futures.popleft()
+                outs = f.result()
+                f.release()
+                for out in outs:
+                    yield out
+                    if stage is not None:
+                        stage.step()
+        finally:
+            if futures and self.client is not None:
+                self.client.cancel(list(futures))
