@@ -248,20 +248,26 @@ def _pose_warnings(stages, n_cand):
 # --- outputs ---------------------------------------------------------------------------------------
 
 def write(result: PairResult, folder, *, cancelled=None):
-    """points.ply, report.json and report.html into the existing folder `folder`."""
+    """points.ply, report.json and report.html into the existing folder
+    `folder`. Returns the result with the write's and the report's timings
+    added (a copy)."""
+    import dataclasses
     folder = Path(folder)
+    timing = dict(result.timing_s)   # the result given stays as it is
+    result = dataclasses.replace(result, timing_s=timing)
     m, (f0, f1) = result.matches, result.features
     xy0, xy1 = f0.xy[m.i0], f1.xy[m.i1]
     t0 = time.perf_counter()
     export.write_ply(folder / "points.ply", result.points, result.rgb, error=result.per_point_error * DEG,
                      parallax=m.result.parallax * DEG, u0=xy0[:, 0], v0=xy0[:, 1], u1=xy1[:, 0], v1=xy1[:, 1])
-    result.timing_s["write"] = time.perf_counter() - t0
+    timing["write"] = time.perf_counter() - t0
     checkpoint(cancelled)
     t0 = time.perf_counter()
     rep = report_dict(result)
     _report_page(result, rep, folder / "report.html")
-    result.timing_s["report"] = time.perf_counter() - t0
+    timing["report"] = time.perf_counter() - t0
     report.write_json(folder / "report.json", rep)
+    return result
 
 
 def _removed(stages):
@@ -375,10 +381,12 @@ def main(*, image0, image1, output, pose=None, model=None, overwrite=False, prog
     pair = read_inputs(image0, image1, pose=pose, model=model)
     t_read = time.perf_counter() - t0
     result = compute(pair, progress=progress, cancelled=cancelled, **options)
-    result.timing_s["read"] = t_read
-    result.options.update(image0=str(image0), image1=str(image1), pose=None if pose is None else str(pose),
-                          model=None if model is None else str(model))
+    import dataclasses
+    result = dataclasses.replace(result, timing_s={**result.timing_s, "read": t_read},
+                                 options={**result.options, "image0": str(image0), "image1": str(image1),
+                                          "pose": None if pose is None else str(pose),
+                                          "model": None if model is None else str(model)})
     Stage(progress, cancelled, "writing outputs", 1)
     with export.atomic_dir(output, overwrite, inputs, cancelled) as tmp:
-        write(result, tmp, cancelled=cancelled)
+        result = write(result, tmp, cancelled=cancelled)
     return result

@@ -141,29 +141,35 @@ def write(result: Retriangulated, folder, *, cancelled=None):
     """sparse/ (binary COLMAP model), points.ply, report.json and
     report.html into the existing folder `folder`. The model is written in
     a thread of its own beside the report (its kernels and file writes
-    release the GIL); an error or a cancellation here waits for it."""
+    release the GIL); an error or a cancellation here waits for it.
+    Returns the result with the write's and the report's timings added (a
+    copy)."""
+    import dataclasses
     from concurrent.futures import ThreadPoolExecutor
     folder = Path(folder)
     (folder / "sparse").mkdir()
     s = result.scene
+    timing = dict(result.timing_s)   # the result given stays as it is
+    result = dataclasses.replace(result, timing_s=timing)
 
     def model():
         t0 = time.perf_counter()
         colmap.write_model(s, folder / "sparse")
-        result.timing_s["write.model"] = time.perf_counter() - t0
+        timing["write.model"] = time.perf_counter() - t0
     with ThreadPoolExecutor(1, thread_name_prefix="angtri-writer") as pool:
         written = pool.submit(model)
         t0 = time.perf_counter()
         export.write_ply(folder / "points.ply", s.xyz, s.rgb, error=result.mean_error * DEG,
                          parallax=result.parallax * DEG, n_inliers=s.track_lengths, **export.split_id(s.point_ids))
-        result.timing_s["write.cloud"] = time.perf_counter() - t0
+        timing["write.cloud"] = time.perf_counter() - t0
         checkpoint(cancelled)
         t0 = time.perf_counter()
         rep = result.report
         _report_page(result, rep, folder / "report.html")
-        result.timing_s["report"] = time.perf_counter() - t0
+        timing["report"] = time.perf_counter() - t0
         written.result()
     report.write_json(folder / "report.json", rep)
+    return result
 
 
 def report_dict(result: Retriangulated):
@@ -281,11 +287,12 @@ def main(*, model, output, overwrite=False, undistort=False, progress=None, canc
                                     f"{options['images']} ({missing[0]}, ...)")
     t_read = time.perf_counter() - t0
     result = compute(scene, progress=progress, cancelled=cancelled, **options)
-    result.timing_s["read"] = t_read
-    result.options["model"] = str(model)
+    import dataclasses
+    result = dataclasses.replace(result, timing_s={**result.timing_s, "read": t_read},
+                                 options={**result.options, "model": str(model)})
     Stage(progress, cancelled, "writing outputs", 1)
     with export.atomic_dir(output, overwrite, inputs, cancelled) as tmp:
-        write(result, tmp, cancelled=cancelled)
+        result = write(result, tmp, cancelled=cancelled)
         if undistort:
             Stage(progress, cancelled, "undistorting images", 1)
             export.write_undistorted(tmp / "sparse", options["images"], tmp / export.UNDISTORTED)

@@ -553,9 +553,12 @@ def write(result: Triangulated, folder, *, transforms=None, normalisation=None, 
     writes it) and a copy of the json for that folder, its ply_file_path
     set: a dataset folder `ns-train splatfacto --data` takes as it is;
     with `normalisation` (an `io.neus.Normalisation`) points_normalised.ply,
-    the points in its unit-sphere frame."""
+    the points in its unit-sphere frame. Returns the result with the
+    write's and the report's timings added (a copy)."""
     folder = Path(folder)
     s = result.scene
+    timing = dict(result.timing_s)   # the result given stays as it is: a copy with these timings is returned
+    result = dataclasses.replace(result, timing_s=timing)
     t0 = time.perf_counter()
     (folder / "sparse").mkdir()
     colmap.write_model(s, folder / "sparse")
@@ -567,13 +570,14 @@ def write(result: Triangulated, folder, *, transforms=None, normalisation=None, 
         nerfstudio.write_transforms(transforms, folder / "transforms.json", ply_file_path="sparse_pc.ply")
     if normalisation is not None:
         export.write_ply(folder / "points_normalised.ply", normalisation.to_normalised(s.xyz), s.rgb)
-    result.timing_s["write"] = time.perf_counter() - t0
+    timing["write"] = time.perf_counter() - t0
     checkpoint(cancelled)
     t0 = time.perf_counter()
     rep = report_dict(result)
     _report_page(result, rep, folder / "report.html")
-    result.timing_s["report"] = time.perf_counter() - t0
+    timing["report"] = time.perf_counter() - t0   # report.json's timings hold it (the same dict)
     report.write_json(folder / "report.json", rep)
+    return result
 
 
 def report_dict(result: Triangulated):
@@ -683,16 +687,16 @@ def main(*, model, images=None, output, pairs=None, overwrite=False, normalised=
     t_read = time.perf_counter() - t0
     result = compute(scene, posed.paths if posed.paths is not None else images, pairs=pair_names,
                      progress=progress, cancelled=cancelled, **options)
-    result.timing_s["read"] = t_read
-    result.options.update(model=str(model), pairs=None if pairs is None else str(pairs), poses=posed.format)
     notes = list(posed.notes)
     if posed.paths is not None:
         notes.append(f"sparse/ names each image by its path relative to {posed.image_root}")
-    result = dataclasses.replace(result, notes=tuple(notes))
+    result = dataclasses.replace(result, notes=tuple(notes), timing_s={**result.timing_s, "read": t_read},
+                                 options={**result.options, "model": str(model), "poses": posed.format,
+                                          "pairs": None if pairs is None else str(pairs)})
     Stage(progress, cancelled, "writing outputs", 1)
     with export.atomic_dir(output, overwrite, inputs, cancelled) as tmp:
-        write(result, tmp, transforms=posed.transforms,
-              normalisation=posed.normalisation if normalised else None, cancelled=cancelled)
+        result = write(result, tmp, transforms=posed.transforms,
+                       normalisation=posed.normalisation if normalised else None, cancelled=cancelled)
         if undistort:
             Stage(progress, cancelled, "undistorting images", 1)
             export.write_undistorted(tmp / "sparse", posed.image_root, tmp / export.UNDISTORTED)
