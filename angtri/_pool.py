@@ -9,7 +9,7 @@ its own small `ImageCache`. Feature detection runs on threads in a worker
 of its own, which ends with it: the memory OpenCV's SIFT took (glibc keeps
 a thread's heap for reuse, 450 MB after the phone video's 71 frames) goes
 with it, before the pair stages. Workers ignore SIGINT and SIGTERM from their
-start (`_children_ignore_signals`), so a Ctrl-C acts only through the
+start (`_children_start_blocked`), so a Ctrl-C acts only through the
 parent, whose `cancelled()` stops the work between pairs; the workers then
 finish the chunk in hand and exit.
 """
@@ -36,8 +36,9 @@ def _start(scene, paths, features_path):
     global _context
     import cv2
     import numba
-    for s in (signal.SIGINT, signal.SIGTERM):   # the parent stops us
+    for s in (signal.SIGINT, signal.SIGTERM):   # the parent stops us; they came blocked
         signal.signal(s, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
     from .io.h5 import FeatureStore
     from .multiview import ImageCache
     numba.set_num_threads(1)   # the workers are the parallelism
@@ -47,29 +48,19 @@ def _start(scene, paths, features_path):
 
 
 @contextmanager
-def _children_ignore_signals():
-    """While the workers are spawned: SIGINT and SIGTERM blocked and ignored
-    in this process (from its main thread), restored afterwards. A spawned
-    Python inherits an ignored SIGINT and keeps it ignored (it installs its
-    KeyboardInterrupt handler only over the default), so the workers ignore
-    a Ctrl-C from their very start; the parent's handlers see it, and stop
-    them. A signal that arrives within these few milliseconds is lost."""
-    import threading
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    sigs = (signal.SIGINT, signal.SIGTERM)
+def _children_start_blocked():
+    """While the workers are spawned: SIGINT and SIGTERM blocked in this
+    thread's signal mask (put back afterwards), which a spawned child
+    inherits; each worker ignores both before it unblocks them (`_start`),
+    so the workers never act on a Ctrl-C, from their very start, and the
+    parent's handlers see it and stop them. No handler is changed, and a
+    signal that arrives meanwhile is not lost: it waits in this process
+    until the mask is put back."""
+    sigs = {signal.SIGINT, signal.SIGTERM}
     mask = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
-    handlers = [signal.getsignal(s) for s in sigs]
     try:
-        for s, h in zip(sigs, handlers):
-            if h is not None:   # None: set outside Python, not ours to change
-                signal.signal(s, signal.SIG_IGN)
         yield
     finally:
-        for s, h in zip(sigs, handlers):
-            if h is not None:
-                signal.signal(s, h)
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
@@ -105,7 +96,7 @@ class Workers:
         scene = scene.with_keypoints([np.empty((0, 2))] * scene.num_images)   # (1.4 MB of the phone video's
         # 113 k, which the spawn's pipe took 0.23 s a worker to pass)
         args = (scene, self.images.paths, str(self.images.store.path) if self.features else None)
-        with _children_ignore_signals():
+        with _children_start_blocked():
             self.pool = ProcessPoolExecutor(self.n, mp_context=ctx, initializer=_start, initargs=args)
             futures = [self.pool.submit(_ready) for _ in range(self.n)]   # spawns them all
         try:

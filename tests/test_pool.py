@@ -20,8 +20,10 @@ from tests.helpers import FIXTURES, ROOT
 def _probe(context, row):   # runs where the Workers put it
     scene, images = context
     time.sleep(0.005)   # long enough a task that a worker still starting gets some
-    return (os.getpid(), signal.getsignal(signal.SIGINT) is signal.SIG_IGN,
-            signal.getsignal(signal.SIGTERM) is signal.SIG_IGN, len(images.features(row)), scene.names[row])
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    return (os.getpid(), signal.getsignal(signal.SIGINT) is signal.SIG_IGN and signal.SIGINT not in blocked,
+            signal.getsignal(signal.SIGTERM) is signal.SIG_IGN and signal.SIGTERM not in blocked,
+            len(images.features(row)), scene.names[row])
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +61,7 @@ def test_workers_answer_as_this_process_and_ignore_ctrl_c(images):
     assert _handlers() == before
     assert [o[3:] for o in there] == [o[3:] for o in here]
     assert len(pids) == 2 and os.getpid() not in pids
-    assert all(o[1] and o[2] for o in there)              # SIGINT, SIGTERM ignored in the workers
+    assert all(o[1] and o[2] for o in there)              # SIGINT, SIGTERM ignored (not left blocked) there
     assert {o[0] for o in here} == {os.getpid()}
     deadline = time.time() + 10                            # leaving the block stops them
     while any(os.path.exists(f"/proc/{p}") for p in pids) and time.time() < deadline:
