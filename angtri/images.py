@@ -1,32 +1,9 @@
 """Images in: found by a scene's names under a folder, read by OpenCV, checked against their cameras."""
-import os
-import sys
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from .io.colmap import ModelError
-
-
-@contextmanager
-def _native_stderr_silenced():
-    """libjpeg prints "Premature end of JPEG file" and the like straight to
-    file descriptor 2; a command's stderr is for its one error line."""
-    try:
-        sys.stderr.flush()
-        saved = os.dup(2)
-    except (OSError, ValueError):
-        yield
-        return
-    null = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(null, 2)
-        yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(null)
 
 
 def read_bgr(path):
@@ -35,9 +12,8 @@ def read_bgr(path):
     path = Path(path)
     if not path.is_file():
         return None
-    try:
-        with _native_stderr_silenced():
-            return cv2.imread(str(path), cv2.IMREAD_COLOR)
+    try:   # (libjpeg's warnings go to the process's stderr: the command line sends them to /dev/null)
+        return cv2.imread(str(path), cv2.IMREAD_COLOR)
     except cv2.error:
         return None
 

@@ -5,7 +5,6 @@ sequence order, and the command's file."""
 import sys
 
 import numpy as np
-import pytest
 
 from angtri import multiview, pairs, synthetic
 from tests.helpers import FIXTURES, cli, one_error_line
