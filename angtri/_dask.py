@@ -10,7 +10,8 @@ documents it; angtri opens no port and takes no credentials of its own.
 
 Each task is a chunk of items run by fn(context, item) as on a local
 worker: context is (scene, ImageCache) made once per worker process and
-run (the scene's cameras, poses and names travel once to every worker;
+run (the scene's cameras, poses and names travel to every worker once,
+as the result of a task that a lost worker's death makes again;
 the images and features.h5 are read from the paths the client gives, so
 every worker must see them at the same paths: a shared file system). The
 client gets the results back in order, so a run gives the same model on a
@@ -62,6 +63,10 @@ def _run_chunk(fn, token, scene, paths, features_path, items):
             cv2.setNumThreads(cv_threads)
 
 
+def _identity(x):
+    return x
+
+
 class DaskWorkers:
     """`_pool.Workers`' interface on the Dask cluster at `address` (a
     scheduler's address, e.g. tcp://host:8786 or tls://...), over `images`
@@ -78,10 +83,12 @@ class DaskWorkers:
         self.here = False
         scene = images.scene
         scene = scene.with_keypoints([np.empty((0, 2))] * scene.num_images)
-        self.scene = self.client.scatter(scene, broadcast=True, hash=False)
-        # absolute: a worker runs in a folder of its own
-        self.paths = self.client.scatter({k: Path(os.path.abspath(p)) for k, p in images.paths.items()},
-                                         broadcast=True, hash=False)
+        # the scene and the paths (absolute: a worker runs in a folder of its own) as tasks, not scattered
+        # data: a task's result that a dead worker held is made again (scattered data would be lost, its
+        # replicas being Dask's to reduce), and the tasks that need it wait for it
+        self.scene = self.client.submit(_identity, scene, key=f"angtri-scene-{self.token}")
+        self.paths = self.client.submit(_identity, {k: Path(os.path.abspath(p)) for k, p in images.paths.items()},
+                                        key=f"angtri-paths-{self.token}")
 
     def __enter__(self):
         return self
