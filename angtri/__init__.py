@@ -12,7 +12,7 @@ changes no signal handler, environment variable or warnings filter.
 # import zlib (or angtri) first for their own zlib use.
 import zlib  # noqa: F401  isort: skip
 
-__version__ = "0.5.0"
+__version__ = "0.6.0"
 
 _LAZY = {"METHODS": "twoview", "Status": "twoview", "Triangulation": "twoview",
          "relative_pose": "twoview", "triangulate": "twoview", "triangulate_world": "twoview",

@@ -21,9 +21,12 @@ import os
 import threading
 import uuid
 from collections import deque
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+
+from .images import ImageCache
 
 _contexts = {}             # in a worker process: run token -> (scene, ImageCache)
 _lock = threading.Lock()   # one task at a time in a worker process: numba's
@@ -31,9 +34,7 @@ _lock = threading.Lock()   # one task at a time in a worker process: numba's
 
 
 def _context(token, scene, paths, features_path):
-    from . import _pool
     from .io.h5 import FeatureStore
-    from .multiview import ImageCache
     with _lock:
         if token not in _contexts:
             for old in list(_contexts):   # one run's context kept: an earlier run's store closed
@@ -41,7 +42,7 @@ def _context(token, scene, paths, features_path):
                 if store is not None:
                     store.close()
             store = FeatureStore.reader(features_path) if features_path is not None else None
-            _contexts[token] = (scene, ImageCache(scene, paths, store, _pool.WORKER_CACHE, _pool.WORKER_ROWS))
+            _contexts[token] = (scene, ImageCache.worker(scene, paths, store))
         return _contexts[token]
 
 
@@ -61,6 +62,31 @@ def _run_chunk(fn, token, scene, paths, features_path, items):
         finally:
             numba.set_num_threads(threads)
             cv2.setNumThreads(cv_threads)
+
+
+@contextmanager
+def client(scheduler):
+    """A `distributed.Client` of the Dask scheduler at `scheduler` (an
+    address: tcp://host:8786, tls://..., as Dask takes it) for the block;
+    None without one; a one-line ModelError where distributed is missing
+    or the scheduler cannot be reached."""
+    from .io.colmap import ModelError
+    if scheduler is None:
+        yield None
+        return
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ModelError("--scheduler needs Dask's distributed (make install installs it; or pip install "
+                         "'angtri[dask]')") from None
+    try:
+        c = Client(scheduler, set_as_default=False, timeout="20s")
+    except (OSError, TimeoutError, ValueError) as e:
+        raise ModelError(f"{scheduler}: no Dask scheduler there ({e.__class__.__name__}: {e})") from None
+    try:
+        yield c
+    finally:
+        c.close()
 
 
 def _identity(x):

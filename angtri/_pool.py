@@ -1,4 +1,5 @@
-"""Per-image and per-pair work on worker processes, for `multiview`'s stages.
+"""Per-image and per-pair work on worker processes: the map steps' executor (`features.extract`,
+`matches.run`) on this machine, or on a Dask cluster (`executor`, `_dask.DaskWorkers`).
 
 Matching a pair is a few numba kernels between many short numpy steps
 that hold the GIL, so threads do not scale it (two threads ran the phone
@@ -23,11 +24,10 @@ from contextlib import contextmanager
 import numpy as np
 
 from .control import Stage
+from .images import ImageCache
 
 MIN_ITEMS = 100   # fewer pairs run in the calling process: a worker costs ~1 s to start, and for
                   # so few the kernels (numba threads) already fill the cores (Lund door, Fountain-P11)
-WORKER_CACHE = 256 * 2**20  # bytes of each worker's ImageCache, and its images (rows): those of the pairs
-WORKER_ROWS = 48            # in flight (an image and its partners: 21 in a video) and their neighbours'
 
 _context = None            # in a worker: (scene, ImageCache)
 
@@ -40,11 +40,10 @@ def _start(scene, paths, features_path):
         signal.signal(s, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
     from .io.h5 import FeatureStore
-    from .multiview import ImageCache
     numba.set_num_threads(1)   # the workers are the parallelism
     cv2.setNumThreads(1)
     store = FeatureStore.reader(features_path) if features_path is not None else None
-    _context = (scene, ImageCache(scene, paths, store, WORKER_CACHE, WORKER_ROWS))
+    _context = (scene, ImageCache.worker(scene, paths, store))
 
 
 @contextmanager
@@ -62,6 +61,17 @@ def _children_start_blocked():
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+def executor(images, workers=1, *, client=None, features=True, min_items=None, here=None):
+    """The one executor of the map steps: `Workers` (`workers` processes on
+    this machine) or, with `client` (a `distributed.Client`), its Dask
+    cluster's workers (`_dask.DaskWorkers`, the same interface). images: an
+    `images.ImageCache` of the scene."""
+    if client is not None:
+        from ._dask import DaskWorkers
+        return DaskWorkers(images, None, features=features, client=client)
+    return Workers(images, workers, features=features, min_items=min_items, here=here)
 
 
 class Workers:

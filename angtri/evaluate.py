@@ -252,7 +252,8 @@ def fountain_problems(root, a=4, b=5, max_features=8192):
     epipolar geometry (as `angtri pair` finds them)."""
     import cv2
     from .datasets import strecha_camera
-    from .matching import epipolar_match, features
+    from .features import detect
+    from .matching import epipolar_match
     root = Path(root)
 
     def camera(i):
@@ -264,7 +265,7 @@ def fountain_problems(root, a=4, b=5, max_features=8192):
     xy = []
     for i in (a, b):
         img = cv2.imread(str(root / "images" / f"{i:04d}.jpg"), cv2.IMREAD_COLOR)
-        ft = features(img, "sift", max_features)
+        ft = detect(img, "sift", max_features)
         xy.append((ft.xy, ft.desc))
     Ki = np.linalg.inv(K)
     f = [np.column_stack([k[0], np.ones(len(k[0]))]) @ Ki.T for k in xy]

@@ -1,4 +1,8 @@
-"""Images in: found by a scene's names under a folder, read by OpenCV, checked against their cameras."""
+"""Images in: found by a scene's names under a folder, read by OpenCV, checked against their cameras;
+`ImageCache`, what the pair stages need of each image, made on demand."""
+import os
+import threading
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +54,48 @@ def find(folder, names):
     return found, missing
 
 
+def posed_paths(scene, images):
+    """{image row: path} of every posed image of `scene`: `images` a folder
+    holding them by name, or one path per image row; ModelError (one line)
+    where any is missing or not an image OpenCV reads."""
+    import cv2
+    if isinstance(images, (str, os.PathLike)):
+        paths, missing = find(images, scene.names)
+    else:
+        paths = {k: Path(p) for k, p in enumerate(images)}
+        if len(paths) != scene.num_images:
+            raise ValueError(f"{len(paths)} image paths for {scene.num_images} images")
+        missing = [str(p) for p in paths.values() if not p.is_file()]
+    if missing:
+        where = images if isinstance(images, (str, os.PathLike)) else folder_of(paths)
+        raise ModelError(f"{where}: {len(missing)} of the {scene.num_images} posed images not found "
+                         f"({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''})")
+    for p in paths.values():
+        if not cv2.haveImageReader(str(p)):
+            raise ModelError(f"{p}: not a readable image")
+    return paths
+
+
+def posed_images(model, images=None, needed=True):
+    """(Scene, {image row: path}) of the posed images of `model` (any format
+    `io.posed` reads) under `images` (required for a COLMAP model; for the
+    others it replaces the folder the format names). With needed=False a
+    COLMAP model without `images` gives (Scene, None)."""
+    from .io.colmap import read_model
+    from .io.posed import detect, read_posed
+    if not needed and images is None:
+        fmt, file = detect(model)
+        if fmt == "colmap":
+            return read_model(file, points=False), None
+    posed = read_posed(model, images)
+    return posed.scene, posed_paths(posed.scene, posed.paths if posed.paths is not None else images)
+
+
+def folder_of(paths):
+    """The deepest folder holding all of `paths` ({row: path})."""
+    return os.path.commonpath([os.path.abspath(p.parent) for p in paths.values()])
+
+
 def jpeg_base64(img, quality=85):
     """Base64 JPEG of a BGR image (for the self-contained report pages)."""
     import base64
@@ -91,3 +137,61 @@ def track_colours(scene, rows, paths, fallback):
     seen = n > 0
     out[seen] = np.round(sums[seen] / n[seen, None]).astype(np.uint8)
     return out, unreadable
+
+
+WORKER_CACHE = 256 * 2**20  # bytes of each worker's ImageCache, and its images (rows): those of the pairs
+WORKER_ROWS = 48            # in flight (an image and its partners: 21 in a video) and their neighbours'
+
+
+class ImageCache:
+    """What matching an image's pairs needs, per image row, made on demand
+    and kept, the most recently used first, up to `budget` bytes and (if
+    given) the items of `rows` rows: its gray pixels for the dense check
+    (`matching.dense_image`), and with a feature store its features and
+    their rays. Safe to use from several threads."""
+
+    def __init__(self, scene, paths, features=None, budget=512 * 2**20, rows=None):
+        self.scene, self.paths, self.store, self.budget, self.max_rows = scene, paths, features, budget, rows
+        self.items, self.lock, self.bytes = OrderedDict(), threading.RLock(), 0   # rays() takes features() inside
+        self.rows = {}   # row: its items held
+
+    @classmethod
+    def worker(cls, scene, paths, features=None):
+        """The cache of a worker process (`_pool`, `_dask`): WORKER_CACHE
+        bytes, WORKER_ROWS rows."""
+        return cls(scene, paths, features, WORKER_CACHE, WORKER_ROWS)
+
+    def bgr(self, row):
+        return load(self.paths[row], self.scene.camera(row))
+
+    def _get(self, key, make):
+        with self.lock:
+            if key in self.items:
+                self.items.move_to_end(key)
+                return self.items[key][0]
+            value = make()
+            size = value.nbytes if isinstance(value, np.ndarray) else \
+                sum(a.nbytes for a in (value.xy, value.desc, value.angle, value.scale))   # features.Features
+            self.items[key] = (value, size)
+            self.bytes += size
+            self.rows[key[1]] = self.rows.get(key[1], 0) + 1
+            while len(self.items) > 1 and (self.bytes > self.budget or
+                                           (self.max_rows is not None and len(self.rows) > self.max_rows)):
+                (_, row, *_), (_, size) = self.items.popitem(last=False)
+                self.bytes -= size
+                self.rows[row] -= 1
+                if not self.rows[row]:
+                    del self.rows[row]
+            return value
+
+    def dense(self, row, upsample):
+        from . import matching
+        return self._get(("dense", row, upsample),
+                         lambda: matching.dense_image(matching.gray(self.bgr(row)), upsample))
+
+    def features(self, row):
+        return self._get(("features", row), lambda: self.store.get(self.scene.names[row]))
+
+    def rays(self, row):
+        from .cameras import cam_rays
+        return self._get(("rays", row), lambda: cam_rays(self.scene.camera(row), self.features(row).xy))

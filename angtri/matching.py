@@ -1,6 +1,6 @@
 """OpenCV features and pose-aware matching of an image pair, on rays.
 
-`features(img)` runs once per image; `match(f0, f1, cam0, cam1, R, t)` for any
+`features.detect(img)` runs once per image; `match(f0, f1, cam0, cam1, R, t)` for any
 pair with known cameras and relative pose (x1 = R x0 + t). Everything works
 on unit rays and camera projection, so every COLMAP camera model (fisheye
 beyond 90 degrees and 360-degree panoramas included) is treated alike.
@@ -40,138 +40,16 @@ import numpy as np
 from numba import njit, prange
 
 from .cameras import cam_rays, pixel_angle, project
+from .features import Features, enlarged_size
 
-FEATURES = ("sift", "orb", "akaze", "brisk")
 MATCHERS = ("verified", "fast")
-UPSAMPLE_TO = 1600      # SIFT's input enlarged to this longer side, at most x2 (`upsample_factor`)
-SHRINK_TO = 3200        # and shrunk to this one where longer (COLMAP's max_image_size)
-CONTRAST = 0.0025       # SIFT DoG contrast threshold, OpenCV's scale (its default 0.04; COLMAP 0.02 on its own)
 CANDIDATE_RATIO = 0.95  # Lowe's ratio for the unverified candidates (`match`): loose, a track's geometry judges them
 
 
 def cache_settings():
-    """What a features.h5 and a matches.h5 made earlier must agree on to be
-    reused, beyond the options: (features', matches')."""
-    return ({"contrast": CONTRAST, "upsample_to": UPSAMPLE_TO, "shrink_to": SHRINK_TO,
-             "candidates_per_keypoint": CANDIDATES_PER_KEYPOINT, "budget_band_px": BUDGET_BAND_PX},
-            {"candidate_ratio": CANDIDATE_RATIO})
-
-
-@dataclass
-class Features:
-    """Keypoints of one image. xy (N, 2) pixels, COLMAP convention (the
-    centre of the top-left pixel is (0.5, 0.5)); desc (N, D) uint8 (RootSIFT
-    scaled to 0..255 as COLMAP stores it, or the bits of a binary
-    descriptor); angle (N,) radians (image axes, y down; NaN when the
-    detector has none); scale (N,) keypoint diameter in pixels; binary:
-    Hamming-type descriptor; upsample: the factor the image was enlarged by
-    for the detector (1: not at all)."""
-    xy: np.ndarray
-    desc: np.ndarray
-    angle: np.ndarray
-    scale: np.ndarray
-    binary: bool = False
-    upsample: float = 1.0
-
-    def __len__(self):
-        return len(self.xy)
-
-
-def upsample_factor(width, height):
-    """How much SIFT's input is enlarged: to a longer side of UPSAMPLE_TO
-    pixels, by at most x2 (SIFT's own first octave doubles it again); an
-    image longer than SHRINK_TO is shrunk to that, as COLMAP shrinks it.
-    Small images have their finest repeatable keypoints below the scale
-    SIFT resolves at their own size (the Middlebury pairs at x2, a 720x1280
-    phone frame at x1.25); a photograph between the two has enough."""
-    longer = max(width, height)
-    if longer > SHRINK_TO:
-        return SHRINK_TO / longer
-    return float(min(2.0, max(1.0, UPSAMPLE_TO / longer)))
-
-
-def sift_bytes(width, height, at_most=2.0):
-    """About the memory OpenCV's SIFT takes for an image, enlarged or
-    shrunk by `upsample_factor` (enlarged by `at_most` at most): 56 bytes
-    per pixel of its doubled first octave (float32 Gaussian and difference
-    levels, gradients; 1.37 GB measured for a 3072x2048 image)."""
-    f = min(upsample_factor(width, height), at_most)
-    return 56 * (2 * f * width) * (2 * f * height)
-
-
-def keypoint_budget(width, height):
-    """Keypoints worth detecting in a `width` x `height` image for matching
-    along epipolar lines: as many as leave each keypoint about
-    CANDIDATES_PER_KEYPOINT others, on average, within +-BUDGET_BAND_PX of
-    its epipolar line (a line about the image diagonal long), in the
-    strongest first. Matching a pair costs keypoints x candidates, so this
-    grows as the square root of the area (7,530 at 480x270, 20,000 at
-    720x1280, 32,768 from 1600x1200 up) and caps the textured small frames
-    of a video, where SIFT on the enlarged image finds 12-30 thousand: on
-    Lund door at 480x717, 12,800 of them give 2.5x fewer points than
-    30,000 in 2.5x less time, at 0.184 px against 0.222."""
-    diag = math.hypot(width, height)
-    band = 2 * BUDGET_BAND_PX * diag
-    return int(min(32768, max(1024, CANDIDATES_PER_KEYPOINT * width * height / band)))
-
-
-CANDIDATES_PER_KEYPOINT = 128
-BUDGET_BAND_PX = 2.0
-
-
-def _enlarged_size(width, height, factor):
-    return max(1, int(round(factor * width))), max(1, int(round(factor * height)))
-
-
-def features(img, kind="sift", max_features=None, upsample=None) -> Features:
-    """Detect and describe keypoints of a BGR (or gray) uint8 image.
-
-    SIFT (default): contrast threshold CONTRAST, the image enlarged by
-    `upsample` first (default: `upsample_factor`), keypoints mapped back to
-    the original pixels. max_features: default 32768 for SIFT, 8192 for
-    the others (the strongest kept).
-    """
-    import cv2
-    gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    h, w = gray.shape
-    if upsample is None:
-        upsample = upsample_factor(w, h) if kind == "sift" else 1.0
-    upsample = float(upsample)
-    if max_features is None:
-        max_features = 32768 if kind == "sift" else 8192
-    size = _enlarged_size(w, h, upsample)
-    src = gray if upsample == 1.0 else cv2.resize(gray, size, interpolation=cv2.INTER_LINEAR if upsample > 1
-                                                  else cv2.INTER_AREA)
-    if kind == "sift":
-        det = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=CONTRAST)
-    elif kind == "orb":
-        det = cv2.ORB_create(nfeatures=max_features)
-    elif kind in ("akaze", "brisk"):  # in xfeatures2d since OpenCV 5
-        name = {"akaze": "AKAZE_create", "brisk": "BRISK_create"}[kind]
-        det = (getattr(cv2, name, None) or getattr(cv2.xfeatures2d, name))()
-    else:
-        raise ValueError(f"unknown features {kind!r}; choose from {', '.join(FEATURES)}")
-    kps, desc = det.detectAndCompute(src, None)
-    binary = kind != "sift"
-    if desc is None or not kps:
-        return Features(np.empty((0, 2)), np.empty((0, 256 if binary else 128), np.uint8),
-                        np.empty(0), np.empty(0), binary, upsample)
-    if len(kps) > max_features:  # detectors without a feature budget
-        keep = np.argsort([-k.response for k in kps], kind="stable")[:max_features]
-        kps, desc = [kps[i] for i in keep], desc[keep]
-    # OpenCV puts pixel centres at integers, COLMAP at +0.5; resize maps
-    # (x_big + 0.5) = (x + 0.5) * size / (w, h)
-    f = np.array([size[0] / w, size[1] / h])
-    xy = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) / f
-    angle = np.radians([k.angle if k.angle >= 0 else np.nan for k in kps])
-    scale = np.array([k.size for k in kps], dtype=np.float64) / np.sqrt(f[0] * f[1])
-    if binary:
-        desc = np.unpackbits(desc, axis=1)
-    else:  # RootSIFT (Arandjelovic & Zisserman 2012), stored as COLMAP does
-        d = desc.astype(np.float32)
-        d = np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-12))
-        desc = np.minimum(np.round(512 * d), 255).astype(np.uint8)
-    return Features(xy, np.ascontiguousarray(desc), angle, scale, binary, upsample)
+    """What a matches.h5 made earlier must agree on to be reused, beyond the
+    options (`matches.settings`)."""
+    return {"candidate_ratio": CANDIDATE_RATIO}
 
 
 # --- stage 1-2: candidates along the epipolar planes, mutual best ------------------
@@ -579,7 +457,7 @@ def dense_image(gray, upsample):
     g = np.ascontiguousarray(gray, dtype=np.float32)
     if upsample != 1.0:
         import cv2
-        g = cv2.resize(g, _enlarged_size(g.shape[1], g.shape[0], upsample), interpolation=cv2.INTER_LINEAR)
+        g = cv2.resize(g, enlarged_size(g.shape[1], g.shape[0], upsample), interpolation=cv2.INTER_LINEAR)
     return g
 
 

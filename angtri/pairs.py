@@ -22,15 +22,18 @@ memory that grow with the number of images, not its square:
 3. each image keeps its PAIRS_PER_IMAGE best partners (overlap > 0).
 
 Where every candidate set holds an image's best partners, this is the
-dense rule (`multiview.view_overlap` over all n x n pairs) exactly.
+dense rule (`dense_pairs`: `view_overlap` over all n x n pairs) exactly.
+`read_pairs` and `write_pairs` read and write hloc's pairs files.
 """
+import itertools
 import re
 from pathlib import Path
 
 import numpy as np
 from numba import njit, prange
 
-from .cameras import _closed_form, _closed_pixel, cam_rays
+from .cameras import _closed_form, _closed_pixel, cam_rays, project
+from .io.colmap import ModelError
 
 ALL_PAIRS_UP_TO = 20      # images: every pair is matched up to this many
 PAIRS_PER_IMAGE = 20      # beyond it, each image's best-overlapping partners
@@ -157,7 +160,6 @@ def overlap(scene, pairs, directions=None, scale=None):
                     np.ascontiguousarray(scene.rotations, np.float64), np.ascontiguousarray(scene.trans, np.float64),
                     distorted, P, W, H, seen)
     else:   # any camera model: each camera as the viewer of its partners' samples
-        from .multiview import _seen_by
         order = np.argsort(viewer, kind="stable")
         bounds = np.searchsorted(viewer[order], np.arange(n + 1))
         for j in range(n):
@@ -207,3 +209,111 @@ def write_pairs(path, names, pairs):
             f.write(f"{names[a]} {names[b]}\n")
     os.replace(tmp, path)
     return path
+
+
+def rows(scene, path=None):
+    """Image row pairs (a < b) of `scene` from the hloc-style pairs file
+    `path` (`read_pairs`), or without one chosen from the poses (`select`)."""
+    if path is None:
+        return select(scene)[0]
+    pos = {n: k for k, n in enumerate(scene.names)}
+    return sorted((pos[a], pos[b]) for a, b in read_pairs(path, scene.names))
+
+
+def read_pairs(path, names):
+    """(name0, name1) pairs of an hloc-style file (`name0 name1` per line),
+    each name one of `names`."""
+    index = {nm: i for i, nm in enumerate(names)}
+    out = set()
+    try:
+        lines = Path(path).read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ModelError(f"{path}: cannot read the pairs file ({e.__class__.__name__})") from None
+    for ln, line in enumerate(lines, 1):
+        tok = line.split()
+        if not tok or tok[0].startswith("#"):
+            continue
+        if len(tok) < 2:
+            raise ModelError(f"{path}: line {ln}: a pair needs two image names")
+        for name in tok[:2]:
+            if name not in index:
+                raise ModelError(f"{path}: line {ln}: {name!r} is not a posed image of the model")
+        a, b = index[tok[0]], index[tok[1]]
+        if a != b:
+            out.add((min(a, b), max(a, b)))
+    if not out:
+        raise ModelError(f"{path}: no pairs")
+    return [(names[a], names[b]) for a, b in sorted(out)]
+
+
+# --- the dense rule, n x n (the reference of the tests and benchmarks) ---------------------
+
+def view_overlap(cams, poses, grid=(16, 12), depths=(1, 2, 4, 8, 16, 32, 64)):
+    """(n, n) share of each camera's sample points that the other sees, made
+    symmetric: the sample points lie along a grid of pixel rays (any camera
+    model) at depths of multiples of the median distance between a camera
+    and its nearest neighbour."""
+    n = len(cams)
+    C = np.array([-R.T @ t for R, t in poses])
+    dist = np.linalg.norm(C[:, None] - C[None], axis=2) + np.diag(np.full(n, np.inf))
+    scale = float(np.median(dist.min(1))) if n > 1 else 1.0
+    scale = scale if scale > 0 and np.isfinite(scale) else 1.0
+    samples = []
+    for cam, (R, t), c in zip(cams, poses, C):
+        u, v = np.meshgrid((np.arange(grid[0]) + 0.5) / grid[0] * cam.width,
+                           (np.arange(grid[1]) + 0.5) / grid[1] * cam.height)
+        d = cam_rays(cam, np.column_stack([u.ravel(), v.ravel()])) @ R   # world directions
+        samples.append((c + scale * np.asarray(depths, float)[:, None, None] * d).reshape(-1, 3))
+    samples = np.concatenate(samples)
+    seen = np.zeros((n, n))
+    for j, (cam, (R, t)) in enumerate(zip(cams, poses)):   # every camera's samples at once
+        seen[:, j] = _seen_by(cam, R, t, samples, n)
+        seen[j, j] = 0.0
+    return (seen + seen.T) / 2
+
+
+def _seen_by(cam, R, t, samples, n):
+    """(n,) share of each of n equal runs of world points `samples` that the
+    camera (cam_from_world R, t) sees inside its image."""
+    closed = _closed_form(cam)
+    if closed is not None:   # fused: 1,000 frames' samples are 1.3 M points for each camera
+        out = np.empty(n)
+        _seen_closed(closed[0], closed[1], float(cam.width), float(cam.height), np.asarray(R, np.float64),
+                     np.asarray(t, np.float64), samples, len(samples) // n, out)
+        return out
+    u, v = project(cam, samples @ R.T + t).T   # NaN (not in view) fails every test below
+    return ((u >= 0) & (u <= cam.width) & (v >= 0) & (v <= cam.height)).reshape(n, -1).mean(1)
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _seen_closed(distorted, p, width, height, R, t, samples, per, out):
+    """`_seen_by` for a closed-form camera model (`cameras._closed_pixel`)."""
+    for i in prange(len(out)):
+        c = 0
+        for m in range(i * per, (i + 1) * per):
+            X0, X1, X2 = samples[m, 0], samples[m, 1], samples[m, 2]
+            x = R[0, 0] * X0 + R[0, 1] * X1 + R[0, 2] * X2 + t[0]
+            y = R[1, 0] * X0 + R[1, 1] * X1 + R[1, 2] * X2 + t[1]
+            z = R[2, 0] * X0 + R[2, 1] * X1 + R[2, 2] * X2 + t[2]
+            u, v = _closed_pixel(distorted, p, x, y, z, True)
+            if u >= 0 and u <= width and v >= 0 and v <= height:
+                c += 1
+        out[i] = c / per
+
+
+def dense_pairs(scene):
+    """The dense rule `pairs.select` stands for: `view_overlap` over all n x n
+    pairs, each image's PAIRS_PER_IMAGE best (the reference of the tests
+    and benchmarks; n^2 time and memory)."""
+    cams = [scene.camera(k) for k in range(scene.num_images)]
+    poses = [scene.pose(k) for k in range(scene.num_images)]
+    n = len(cams)
+    if n <= ALL_PAIRS_UP_TO:
+        return list(itertools.combinations(range(n), 2))
+    ov = view_overlap(cams, poses)
+    keep = set()
+    for i in range(n):
+        for j in np.argsort(-ov[i], kind="stable")[:PAIRS_PER_IMAGE]:
+            if ov[i, j] > 0 and i != j:
+                keep.add((min(i, j), int(max(i, j))))
+    return sorted(keep)

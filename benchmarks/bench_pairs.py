@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from angtri import multiview, pairs, synthetic
+from angtri import pairs, synthetic
 from angtri.io import colmap
 
 
@@ -84,7 +84,7 @@ def against_dense(model):
     new, _ = pairs.select(s)
     t1 = time.perf_counter() - t0
     t0 = time.perf_counter()
-    old = multiview.dense_pairs(s)
+    old = pairs.dense_pairs(s)
     t2 = time.perf_counter() - t0
     a, b = set(new), set(old)
     print(f"{model}: {s.num_images} images; {len(a)} pairs in {t1:.2f} s, the dense rule's {len(b)} in {t2:.2f} s;"

@@ -66,3 +66,15 @@ def edit_data_line(path, index, fn):
 def snapshot(folder):
     return sorted((str(p.relative_to(folder)), p.read_bytes() if p.is_file() else None)
                   for p in Path(folder).rglob("*"))
+
+
+def posed_scene(poses, cam=None):
+    """A Scene of posed 640x480 pinhole images (cam_from_world (R, t) each), no points."""
+    import numpy as np
+    from angtri import synthetic
+    from angtri.scene import Scene, quaternion_from_rotation
+    cam = cam or synthetic.camera("PINHOLE", 640, 480, [500.0, 500.0, 320.0, 240.0])
+    n = len(poses)
+    return Scene.from_poses({1: cam}, np.arange(1, n + 1), [f"{k}.png" for k in range(n)], np.ones(n),
+                            quaternion_from_rotation(np.array([R for R, _ in poses])), [t for _, t in poses])
+

@@ -99,7 +99,7 @@ def test_epipolar_match_does_not_depend_on_the_threads(monkeypatch):
 
 
 def test_keypoint_budget_grows_with_the_square_root_of_the_area():
-    from angtri.matching import CANDIDATES_PER_KEYPOINT, keypoint_budget
+    from angtri.features import CANDIDATES_PER_KEYPOINT, keypoint_budget
     small, big = keypoint_budget(480, 270), keypoint_budget(960, 540)
     assert abs(big / small - 2) < 0.01
     # each keypoint's +-2 px band along a diagonal-long line holds ~CANDIDATES_PER_KEYPOINT
@@ -115,12 +115,13 @@ def test_deferred_dense_check_verifies_the_same_matches():
     own last two stages keep."""
     import cv2
     from angtri import matching
+    from angtri.features import detect
     from angtri.commands.pair import load_pose
     from tests.helpers import FIXTURES
     fx = FIXTURES / "pair_fisheye"
     cam0, cam1, R, t = load_pose(fx / "pose.json")
     g0, g1 = (cv2.imread(str(fx / f"image{k}.jpg"), cv2.IMREAD_GRAYSCALE) for k in (0, 1))
-    f0, f1 = matching.features(g0), matching.features(g1)
+    f0, f1 = detect(g0), detect(g1)
     whole = matching.match(f0, f1, cam0, cam1, R, t, gray0=g0, gray1=g1)
     part = matching.match(f0, f1, cam0, cam1, R, t, defer_dense=True)
     assert not part.verified.any() and part.pending.sum() == whole.stages["distinct"]

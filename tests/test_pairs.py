@@ -6,9 +6,12 @@ import sys
 
 import numpy as np
 
-from angtri import multiview, pairs, synthetic
-from tests.helpers import FIXTURES, cli, one_error_line
-from tests.test_multiview import posed_scene
+import pytest
+
+from angtri import pairs, synthetic
+from angtri.io.colmap import ModelError
+from angtri.pairs import read_pairs, view_overlap
+from tests.helpers import FIXTURES, cli, one_error_line, posed_scene
 
 sys.path.insert(0, str(FIXTURES.parent / "benchmarks"))
 from bench_pairs import drone_survey  # noqa: E402
@@ -16,7 +19,7 @@ from bench_pairs import drone_survey  # noqa: E402
 
 def _same_as_dense(scene, at_least=1.0):
     new, how = pairs.select(scene)
-    dense = set(multiview.dense_pairs(scene))
+    dense = set(pairs.dense_pairs(scene))
     assert "view overlap" in how
     assert len(set(new) & dense) >= at_least * len(dense)
     return new
@@ -72,7 +75,7 @@ def test_command_writes_hlocs_pairs_file(tmp_path):
     scene = colmap.read_model(model, points=False)
     assert sorted(tuple(ln.split()) for ln in lines) == sorted(
         (scene.names[a], scene.names[b]) for a, b in pairs.select(scene)[0])
-    assert multiview.read_pairs(out, scene.names)   # what `triangulate --pairs` reads
+    assert pairs.read_pairs(out, scene.names)   # what `triangulate --pairs` reads
     p = cli("pairs", model, "-o", out, "-q")
     assert "exists (--overwrite replaces it)" in one_error_line(p)
     assert cli("pairs", model, "-o", out, "-q", "--overwrite").returncode == 0
@@ -81,3 +84,61 @@ def test_command_writes_hlocs_pairs_file(tmp_path):
     # any format triangulate reads: the pinhole walk's LLFF file (4 images: every pair)
     p = cli("pairs", FIXTURES / "multiview_pinhole" / "poses_bounds.npy", "-o", tmp_path / "llff.txt")
     assert p.returncode == 0 and len((tmp_path / "llff.txt").read_text().splitlines()) == 6
+
+
+def test_view_overlap_any_camera_model():
+    cam = synthetic.camera("PINHOLE", 640, 480, [500.0, 500.0, 320.0, 240.0])
+    ahead = synthetic.look_at(np.array([0.0, 0, 0]), (0, 0, 5))
+    beside = synthetic.look_at(np.array([1.0, 0, 0]), (1, 0, 5))
+    behind = synthetic.look_at(np.array([0.5, 0, 0]), (0.5, 0, -5))
+    ov = view_overlap([cam, cam, cam], [ahead, beside, behind])
+    assert ov[0, 1] > 0.3 and ov[0, 2] == 0 and ov[1, 2] == 0
+    sphere = synthetic.camera("EQUIRECTANGULAR", 1024, 512, [1024.0, 512.0])
+    ov = view_overlap([cam, sphere], [ahead, behind])  # a 360 camera sees everything
+    assert ov[0, 1] > 0.4
+
+
+def test_pairs_file_names_are_checked(tmp_path):
+    f = tmp_path / "pairs.txt"
+    f.write_text("view0.jpg view1.jpg\n# comment\nview1.jpg view3.jpg\n")
+    assert read_pairs(f, ["view0.jpg", "view1.jpg", "view2.jpg", "view3.jpg"]) == \
+        [("view0.jpg", "view1.jpg"), ("view1.jpg", "view3.jpg")]
+    f.write_text("view0.jpg nosuch.jpg\n")
+    with pytest.raises(ModelError, match="nosuch.jpg"):
+        read_pairs(f, ["view0.jpg"])
+
+
+def test_pairs_from_poses_beyond_twenty_images():
+    """30 cameras along a line, all looking ahead: every image gets partners
+    (at most PAIRS_PER_IMAGE of its own choosing), its neighbours among them,
+    and cameras looking away from each other are never paired."""
+    from angtri.pairs import PAIRS_PER_IMAGE, select
+    poses = [synthetic.look_at(np.array([0.3 * k, 0, 0]), (0.3 * k, 0, 10)) for k in range(30)]
+    poses.append(synthetic.look_at(np.array([4.5, 0, 0]), (4.5, 0, -10)))   # faces the other way
+    pairs, how = select(posed_scene(poses))
+    assert "view overlap" in how
+    partners = {i: set() for i in range(len(poses))}
+    for a, b in pairs:
+        partners[a].add(b)
+        partners[b].add(a)
+    for k in range(30):
+        assert {k - 1, k + 1} & set(range(30)) <= partners[k]
+    assert not partners[30]
+    assert len(pairs) <= 30 * PAIRS_PER_IMAGE
+
+
+@pytest.mark.parametrize("model, params", [("PINHOLE", [500.0, 480.0, 320.0, 240.0]),
+                                           ("OPENCV", [500.0, 480.0, 320.0, 240.0, -0.2, 0.05, 0.001, -0.002])])
+def test_view_overlap_fused_projection_is_numpy_s(model, params):
+    # closed-form models count their samples in one fused kernel
+    from angtri.cameras import project
+    from angtri.pairs import _seen_by
+    rng = np.random.default_rng(6)
+    cam = synthetic.camera(model, 640, 480, params)
+    R, t = synthetic.rotation([0.1, -0.2, 0.05]), np.array([0.3, -0.1, 0.5])
+    samples = rng.normal(0, 1, (7 * 500, 3)) + [0.0, 0.0, 3.0]
+    u, v = project(cam, samples @ R.T + t).T
+    want = ((u >= 0) & (u <= 640) & (v >= 0) & (v <= 480)).reshape(7, -1).mean(1)
+    got = _seen_by(cam, R, t, samples, 7)
+    assert 0.1 < want.mean() < 0.9
+    np.testing.assert_allclose(got, want, atol=1.5 / 500)   # a sample on the border may fall either way

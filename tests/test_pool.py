@@ -11,7 +11,8 @@ import time
 
 import pytest
 
-from angtri import _pool, multiview
+from angtri import _pool, features
+from angtri.images import ImageCache
 from angtri.control import Cancelled, Stage
 from angtri.io import colmap, h5
 from tests.helpers import FIXTURES, ROOT
@@ -32,8 +33,8 @@ def images(tmp_path_factory):
     scene = colmap.read_model(fx / "model", points=False)
     paths = {k: fx / "images" / n for k, n in enumerate(scene.names)}
     store = h5.FeatureStore(tmp_path_factory.mktemp("pool") / "features.h5", {"test": 1})
-    cache = multiview.ImageCache(scene, paths, store)
-    multiview.extract(scene, cache, store)
+    cache = ImageCache(scene, paths, store)
+    features.extract(scene, cache, store)
     store.read_only()
     yield cache
     store.close()
@@ -89,12 +90,13 @@ def test_script_without_the_main_guard_gets_one_clear_error(images, tmp_path):
     script.write_text(textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(ROOT)!r})
-        from angtri import _pool, multiview
+        from angtri import _pool
+        from angtri.images import ImageCache
         from angtri.control import Stage
         from angtri.io import colmap, h5
         from tests.test_pool import _probe
         scene = colmap.read_model({str(FIXTURES / "multiview_fisheye" / "model")!r}, points=False)
-        cache = multiview.ImageCache(scene, {{}}, h5.FeatureStore.reader({str(images.store.path)!r}))
+        cache = ImageCache(scene, {{}}, h5.FeatureStore.reader({str(images.store.path)!r}))
         with _pool.Workers(cache, 2) as pool:
             list(pool.map(_probe, [0] * 200, Stage(None, None, "probe", 200)))
     """))

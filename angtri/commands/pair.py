@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import export, images as _images, matching, report
+from .. import export, features as _features, images as _images, matching, report
 from ..cameras import project
 from ..control import Stage, checkpoint
 from ..io import colmap
@@ -192,14 +192,14 @@ def compute(inputs: PairInputs, *, method="l1", features="sift", max_features=No
     """Detect features in both images, match them along the known epipolar
     geometry (`matching.match`), triangulate with `method` and the discard
     rules (angles in radians). ModelError when no point survives."""
-    if features not in matching.FEATURES:
-        raise ModelError(f"unknown features {features!r}; choose from {', '.join(matching.FEATURES)}")
+    if features not in _features.FEATURES:
+        raise ModelError(f"unknown features {features!r}; choose from {', '.join(_features.FEATURES)}")
     timing = {}
     stage = Stage(progress, cancelled, "detecting features", 2)
     t0 = time.perf_counter()
-    f0 = matching.features(inputs.img0, features, max_features)
+    f0 = _features.detect(inputs.img0, features, max_features)
     stage.step()
-    f1 = matching.features(inputs.img1, features, max_features)
+    f1 = _features.detect(inputs.img1, features, max_features)
     stage.step()
     timing["features"] = time.perf_counter() - t0
     Stage(progress, cancelled, "matching and verifying", 1)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..matching import Features
+from ..features import Features
 
 
 SCORE_SCALE = 1e-3   # radians: an angular error of 1 mrad (1 px at a focal length of 1000 px) scores 1/e
@@ -152,7 +152,7 @@ class MatchStore(_Store):
 
     def get(self, pair):
         """(i0, i1, error, verified, stages) of a pair's matches: keypoint
-        indices (int32), angular errors (float32, as `multiview.flat_matches`
+        indices (int32), angular errors (float32, as `tracks.build.flat_matches`
         keeps them), whether each passed every stage of the
         matcher, the matches left after each stage."""
         g = self.file[pair_key(*pair)]
@@ -183,6 +183,19 @@ class MatchStore(_Store):
         g.attrs["stages"] = json.dumps({**json.loads(g.attrs["stages"]), **stages})
 
 
+def _mapped(arrays):
+    """The 1-D `arrays` (one dtype) end to end in one array over an
+    anonymous memory map (Python's `mmap`): unmapped, its pages back to the
+    system, once the last view of it goes."""
+    import mmap
+    dtype = np.dtype(arrays[0].dtype)
+    n = sum(len(a) for a in arrays)
+    out = np.frombuffer(mmap.mmap(-1, max(1, n * dtype.itemsize)), dtype, n)
+    if n:
+        np.concatenate(arrays, out=out)
+    return out
+
+
 class MatchMemory:
     """MatchStore's interface over a dict, for a run whose matches are not
     kept (no cache folder): the same answers without the file (writing
@@ -195,12 +208,13 @@ class MatchMemory:
         self._loose, self._loose_n = [], 0   # entries still in arrays of their own
 
     def _gather(self):
-        """The loose entries' arrays as views into one block each: a block is
-        above glibc's mmap threshold, so it goes back to the system when the
-        matches are let go, where a pair's own small arrays left their memory
-        in the heap, free but counted (0.8 GB at 38 M matches)."""
+        """The loose entries' arrays as views into one block each, a block
+        an anonymous memory map of its own (`_mapped`): its pages go back to
+        the system when the matches are let go, whatever the allocator
+        keeps (a pair's own small arrays left their memory in the heap,
+        free but counted: 0.8 GB at 38 M matches)."""
         for f in (0, 1, 2, 3, 5):
-            block = np.concatenate([e[f] for e in self._loose])
+            block = _mapped([e[f] for e in self._loose])
             k = 0
             for e in self._loose:
                 n = len(e[0])
@@ -216,7 +230,7 @@ class MatchMemory:
         order = np.argsort(i0, kind="stable")   # and in its order: by keypoint of image 0
         k = len(i0)
         self.pairs[tuple(pair)] = [i0[order], np.asarray(i1, np.int32)[order],
-                                   np.asarray(error, np.float32)[order],   # as `multiview.flat_matches` keeps it
+                                   np.asarray(error, np.float32)[order],   # as `tracks.build.flat_matches` keeps it
                                    (np.ones(k, bool) if verified is None else np.asarray(verified, bool))[order],
                                    dict(stages or {}),
                                    (np.zeros(k, bool) if pending is None else np.asarray(pending, bool))[order]]

@@ -16,14 +16,14 @@ matches.h5: one group per pair, `name0/name1` with "/" inside a name as
 its matches reversed, as hloc's own reader does.
 
 `HlocFeatures` answers as `io.h5.FeatureStore` does (`get(name)` ->
-`matching.Features`), so that the track stages take hloc's keypoints as
+`features.Features`), so that the track stages take hloc's keypoints as
 they take angtri's own.
 """
 from pathlib import Path
 
 import numpy as np
 
-from ..matching import Features
+from ..features import Features
 from .colmap import ModelError
 from .h5 import pair_key
 

@@ -261,13 +261,13 @@ def test_worker_processes_give_the_same_model(monkeypatch):
     two (forced for a small scene), against all in this process: the same
     points, bit for bit, and the same counts."""
     import angtri
-    from angtri import _pool, multiview
+    from angtri import _pool, features, matches
     from angtri.commands import triangulate
     fx = FIXTURES / "multiview_fisheye"
     scene = angtri.read_model(fx / "model", points=False)
     here = triangulate.compute(scene, fx / "images", workers=1)
     monkeypatch.setattr(_pool, "MIN_ITEMS", 1)
-    monkeypatch.setattr(multiview, "FEATURE_PROCESSES_FROM", 1)
+    monkeypatch.setattr(features, "FEATURE_PROCESSES_FROM", 1)
     pools, start = [], _pool.Workers._start
     monkeypatch.setattr(_pool.Workers, "_start", lambda self: (pools.append(self.n), start(self)))
     there = triangulate.compute(scene, fx / "images", workers=2)
@@ -277,7 +277,7 @@ def test_worker_processes_give_the_same_model(monkeypatch):
     assert pools == [1, 2], pools   # features on one worker (its threads), pairs on two
     # where the match graph outweighs the idle workers' caches they go while it
     # is built, and the verification starts them again: the same model
-    monkeypatch.setattr(_pool, "WORKER_CACHE", 0)
+    monkeypatch.setattr(matches, "WORKER_CACHE", 0)   # (where `matches.run` looks it up)
     pools.clear()
     again = triangulate.compute(scene, fx / "images", workers=2)
     np.testing.assert_array_equal(here.scene.xyz, again.scene.xyz)
@@ -309,7 +309,7 @@ def test_cache_reused_gives_the_same_model(tmp_path):
             kp = f[im.name]["keypoints"][()]
             np.testing.assert_array_equal(kp + 0.5, np.array([p.xy for p in im.points2D]))
             assert f[im.name]["descriptors"].shape == (128, len(kp))
-            # 512x512 frames: SIFT's input enlarged by multiview.UPSAMPLE_MAX, not pair's x2
+            # 512x512 frames: SIFT's input enlarged by features.UPSAMPLE_MAX, not pair's x2
             assert f[im.name].attrs["upsample"] == pytest.approx(2 ** 0.5)
     with h5py.File(cache / "matches.h5", "r") as f:
         m = f["view0.jpg"]["view1.jpg"]["matches0"][()]
@@ -530,25 +530,3 @@ def test_colmap_model_needs_images(tmp_path):
     assert "needs --images" in one_error_line(p) and not (tmp_path / "o").exists()
 
 
-def test_a_view_the_noise_pruned_still_confirms_its_point():
-    """A point left with two inliers by its images' noise (`noise_ratio`)
-    was confirmed by more views, so it needs no verified match; one that
-    only two views ever saw needs one (`_two_views_verified`)."""
-    import dataclasses
-    from angtri.commands.triangulate import _two_views_verified
-    from angtri.tracks import retriangulate_tracks
-    from tests.tracks.test_tracks import _weak_tail
-    scene, _, k = _weak_tail(21)
-    tr = retriangulate_tracks(scene, max_reproj_error=4.0, outlier_ratio=3.0, noise_ratio=3.0)
-    assert tr.n_inliers[k] == 2 and tr.kept[k]
-    two_only = tr.kept & (tr.n_confirmed == 2)
-    two_only[np.flatnonzero(tr.kept & (np.arange(len(tr.kept)) != k))[:10]] = True   # and ten made so
-    tr = dataclasses.replace(tr, n_confirmed=np.where(two_only, 2, tr.n_confirmed))
-    for t in np.flatnonzero(two_only):   # two inliers each
-        r = np.arange(scene.track_ptr[t], scene.track_ptr[t + 1])
-        tr.inlier[r] = False
-        tr.inlier[r[:2]] = True
-        tr.n_inliers[t] = 2
-    _two_views_verified(scene, tr, np.empty((0, 2), np.int64))   # no verified match at all
-    assert tr.kept[k]
-    assert not tr.kept[two_only].any() and tr.kept[~two_only].all()

@@ -1,5 +1,7 @@
 """features.h5 and matches.h5 in hloc's layout, and MatchMemory, the
 in-memory store of a run without a cache folder: the same answers."""
+import mmap
+
 import h5py
 import numpy as np
 
@@ -9,6 +11,13 @@ from angtri.io import h5
 def _matches(rng, n0=50, k=20):
     i0 = rng.choice(n0, k, replace=False)        # not sorted: the matcher may give any order
     return n0, i0, rng.integers(0, 40, k), rng.uniform(0, 0.01, k), rng.random(k) < 0.5, rng.random(k) < 0.3
+
+
+def _owner(a):
+    """What holds an array's memory: the last base, or the object a memoryview is of."""
+    while isinstance(a, np.ndarray) and a.base is not None:
+        a = a.base
+    return a.obj if isinstance(a, memoryview) else a
 
 
 def test_match_memory_answers_as_the_file(tmp_path):
@@ -26,7 +35,8 @@ def test_match_memory_answers_as_the_file(tmp_path):
             np.testing.assert_array_equal(a, b)
             assert a.dtype == b.dtype
         assert got_m[0].dtype == np.int32 and got_m[2].dtype == np.float32   # 13 bytes a match
-        assert len(got_m[0]) == 0 or got_m[0].base is not None   # a view into its block
+        if len(got_m[0]):   # a view into its block, an anonymous memory map (not the heap)
+            assert isinstance(_owner(got_m[0]), mmap.mmap)
         assert got_f[4] == got_m[4] and file.stages(pair) == memory.stages(pair)
         np.testing.assert_array_equal(file.pending(pair), memory.pending(pair))
     pair = ("a/x.jpg", "b.jpg")
@@ -44,7 +54,7 @@ def test_match_memory_answers_as_the_file(tmp_path):
 
 
 def test_feature_store_reader_sees_what_the_writer_wrote(tmp_path):
-    from angtri.matching import Features
+    from angtri.features import Features
     rng = np.random.default_rng(4)
     f = Features(rng.uniform(0, 100, (30, 2)), rng.integers(0, 256, (30, 128)).astype(np.uint8),
                  rng.uniform(-3, 3, 30), rng.uniform(1, 5, 30), False, 2.0)
