@@ -111,22 +111,39 @@ def build_tracks(n_keypoints, matches, ordered=False):
     off = np.concatenate([[0], np.cumsum(n_keypoints)]).astype(np.int64)
     N = int(off[-1])
     a, b, cost, verified = matches if isinstance(matches, tuple) else flat_matches(n_keypoints, matches)
-    order = slice(None) if ordered else join_order(cost, verified)
-    image_of = np.repeat(np.arange(len(n_keypoints)), n_keypoints).astype(np.int64)
-    parent = np.arange(N, dtype=np.int64)
-    first = np.arange(N, dtype=np.int64)
-    nxt = np.full(N, -1, np.int64)
-    refused = _union_consistent(parent, image_of, first, nxt, a[order], b[order])
-    roots = _roots(parent)
-    size = np.bincount(roots, minlength=N)
-    nodes = np.flatnonzero(size[roots] >= 2)
-    nodes = nodes[np.lexsort((image_of[nodes], roots[nodes]))]
-    r = roots[nodes]
-    starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]]) if len(r) else np.empty(0, np.int64)
-    ptr = np.append(starts, len(nodes)).astype(np.int64)
-    img = image_of[nodes]
     pairs = np.sort(np.column_stack([a[verified], b[verified]]), axis=1)
-    return ptr, img, nodes - off[img], int(refused), pairs
+    if not ordered:
+        order = join_order(cost, verified)
+        a, b = a[order], b[order]
+    # the union-find over the keypoints the matches touch, relabelled 0..K-1
+    # in order (int32): 12 bytes a touched keypoint, where one over every
+    # keypoint took 40 (37 M keypoints in a 3,000-frame video). The labels
+    # keep the ids' order, so the tracks come out as they would over all.
+    touched = np.zeros(N, bool)
+    touched[a] = True
+    touched[b] = True
+    nodes = np.flatnonzero(touched)
+    del touched
+    label = np.empty(N, np.int32)
+    label[nodes] = np.arange(len(nodes), dtype=np.int32)
+    la, lb = label[a], label[b]
+    del label
+    image_of = (np.searchsorted(off, nodes, side="right") - 1).astype(np.int32)
+    parent = np.arange(len(nodes), dtype=np.int32)
+    first, nxt = parent.copy(), np.full(len(nodes), -1, np.int32)
+    refused = _union_consistent(parent, image_of, first, nxt, la, lb)
+    del first, nxt, la, lb
+    roots = _roots(parent)
+    del parent
+    size = np.bincount(roots, minlength=len(nodes))
+    keep = np.flatnonzero(size[roots] >= 2)
+    del size
+    keep = keep[np.lexsort((image_of[keep], roots[keep]))]
+    r = roots[keep]
+    starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]]) if len(r) else np.empty(0, np.int64)
+    ptr = np.append(starts, len(keep)).astype(np.int64)
+    img = image_of[keep].astype(np.int64)
+    return ptr, img, nodes[keep] - off[img], int(refused), pairs
 
 
 def extend_tracks(scene, X, tracks, pairs, features, used, radius_px, cancelled=None):

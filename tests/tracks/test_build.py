@@ -141,3 +141,46 @@ def test_a_view_the_noise_pruned_still_confirms_its_point():
     assert out.kept[k]
     assert not out.kept[two_only].any() and out.kept[~two_only].all()
     np.testing.assert_array_equal(tr.kept, kept)   # a new result: the one given is as it was
+
+
+def test_tracks_are_a_brute_force_union_of_the_matches_in_order():
+    """Against a plain union over every keypoint (a dict of sets), joined in
+    `join_order`, a join refused where the two sets share an image: the same
+    tracks and the same refusals, over random matches that leave most
+    keypoints untouched (the union-find holds only the touched ones)."""
+    from angtri.tracks.build import join_order
+    rng = np.random.default_rng(11)
+    n_kp = [400, 0, 350, 500, 300, 450]
+    off = np.concatenate([[0], np.cumsum(n_kp)])
+    image_of = np.repeat(np.arange(len(n_kp)), n_kp)
+    a, b = [], []
+    for i in range(len(n_kp)):
+        for j in range(i + 1, len(n_kp)):
+            if n_kp[i] and n_kp[j]:
+                k = 40
+                a += list(off[i] + rng.integers(0, n_kp[i] // 4, k))   # a quarter of the keypoints touched
+                b += list(off[j] + rng.integers(0, n_kp[j] // 4, k))
+    a, b = np.array(a, np.int32), np.array(b, np.int32)
+    cost = rng.uniform(0, 1, len(a)).astype(np.float32)
+    ver = rng.random(len(a)) < 0.4
+    sets = {}   # root -> set of keypoints
+    where = {}
+    refused = 0
+    for k in join_order(cost, ver):
+        x, y = int(a[k]), int(b[k])
+        sx, sy = where.get(x, frozenset([x])), where.get(y, frozenset([y]))
+        if sx == sy:
+            continue
+        if {image_of[v] for v in sx} & {image_of[v] for v in sy}:
+            refused += 1
+            continue
+        joined = sx | sy
+        for v in joined:
+            where[v] = joined
+    want = {frozenset((int(image_of[v]), int(v - off[image_of[v]])) for v in s) for s in set(where.values())}
+    ptr, img, kp, got_refused, _ = build_tracks(n_kp, (a, b, cost, ver))
+    got = {frozenset(zip(img[ptr[t]:ptr[t + 1]].tolist(), kp[ptr[t]:ptr[t + 1]].tolist()))
+           for t in range(len(ptr) - 1)}
+    assert got_refused == refused > 0 and got == want and len(want) > 50
+    for t in range(len(ptr) - 1):   # each track by image
+        assert np.all(np.diff(img[ptr[t]:ptr[t + 1]]) > 0)
