@@ -89,6 +89,27 @@ def client(scheduler):
         c.close()
 
 
+def _malloc_trim():
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
+
+
+def worker_notes(client):
+    """What the run should tell the user of the cluster's workers: a worker
+    started by Dask's nanny gets MALLOC_TRIM_THRESHOLD_=65536 (its
+    `distributed.nanny.pre-spawn-environ` default), which turns off glibc's
+    adaptive mmap threshold, and OpenCV's SIFT then runs about 1.2-1.5x
+    slower there (each image's pyramids mapped and faulted in again)."""
+    try:
+        set_ = sorted({v for v in client.run(_malloc_trim).values() if v is not None})
+    except Exception:   # a worker gone meanwhile: nothing to say
+        return []
+    if not set_:
+        return []
+    return [f"the Dask workers run with MALLOC_TRIM_THRESHOLD_={','.join(set_)} (Dask's nanny sets it): feature "
+            "detection is slower there; start them with --no-nanny, or with distributed.nanny.pre-spawn-environ."
+            "MALLOC_TRIM_THRESHOLD_: null in Dask's configuration (README, Many machines)"]
+
+
 def _identity(x):
     return x
 

@@ -25,7 +25,8 @@ FX = FIXTURES / "multiview_fisheye"
 @pytest.fixture
 def cluster(tmp_path):
     """(address, {worker address: process}) of a scheduler and two workers
-    without nannies (a killed worker stays dead, as a lost machine)."""
+    without nannies (a killed worker stays dead, as a lost machine), the
+    second with the malloc setting Dask's nanny gives its workers."""
     if not (BIN / "dask").exists():
         pytest.skip("no dask command in the environment")
     sched_file = tmp_path / "scheduler.json"
@@ -43,7 +44,9 @@ def cluster(tmp_path):
             procs.append(subprocess.Popen([str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-nanny",
                                            "--no-dashboard", "--name", f"w{k}", "--local-directory",
                                            str(tmp_path / f"w{k}")], stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.DEVNULL, env=env))
+                                          stderr=subprocess.DEVNULL,
+                                          # the second as Dask's nanny would start it (its pre-spawn-environ)
+                                          env=dict(env, MALLOC_TRIM_THRESHOLD_="65536") if k else env))
         with distributed.Client(address, set_as_default=False, timeout="30s") as c:
             c.wait_for_workers(2, timeout=60)
             pids = c.run(os.getpid)
@@ -78,6 +81,10 @@ def test_cluster_gives_the_local_model(tmp_path, cluster):
     assert p.returncode == 0, p.stderr
     a, b = _local(tmp_path), _points(out / "sparse")
     assert a.shape == b.shape and np.abs(a - b).max() <= 1e-9 * np.abs(a).max()
+    # the run says where a worker's environment slows the detector (the nanny's malloc setting)
+    notes = json.loads((out / "report.json").read_text())["notes"]
+    assert any("MALLOC_TRIM_THRESHOLD_=65536" in n for n in notes), notes
+    assert not any("MALLOC" in n for n in json.loads((tmp_path / "local" / "report.json").read_text())["notes"])
     # without a shared cache folder the workers could not read features.h5: one line first
     p = cli("triangulate", FX / "model", "--images", FX / "images", "-o", tmp_path / "x", "-q", "--scheduler", address)
     assert p.returncode == 1 and "needs --cache DIR" in p.stderr and not (tmp_path / "x").exists()
@@ -103,3 +110,7 @@ def test_a_worker_killed_mid_run_costs_only_its_tasks(tmp_path, cluster):
     assert run.returncode == 0, err
     a, b = _local(tmp_path), _points(out / "sparse")
     assert a.shape == b.shape and np.abs(a - b).max() <= 1e-9 * np.abs(a).max()
+    # the run says where a worker's environment slows the detector (the nanny's malloc setting)
+    notes = json.loads((out / "report.json").read_text())["notes"]
+    assert any("MALLOC_TRIM_THRESHOLD_=65536" in n for n in notes), notes
+    assert not any("MALLOC" in n for n in json.loads((tmp_path / "local" / "report.json").read_text())["notes"])

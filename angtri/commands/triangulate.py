@@ -136,7 +136,10 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
                          ratio=ratio, matcher=matcher)
     stores = (_hloc_stores(features, matches) if from_hloc else
               _stores(cache, feature_settings, _matches.settings(feature_settings, **match_options)))
+    notes = []
     with stores as (fs, ms), _dask.client(scheduler) as client:
+        if client is not None:
+            notes += _dask.worker_notes(client)
         if from_hloc:
             t0 = time.perf_counter()
             n_kp, found, stages = _matches.verified_hloc(scene, pair_rows, fs, ms, method=method,
@@ -182,7 +185,7 @@ def compute(scene: Scene, images, *, pairs=None, cache=None, method="l1", max_er
                    images=str(images) if isinstance(images, (str, os.PathLike)) else _images.folder_of(paths),
                    cache=None if cache is None else str(cache))
     return Triangulated(scene, built, out, tr, reproj, mean_ang, tr.parallax[tr.kept], pair_rows, how,
-                        stages, refused, options, timing)
+                        stages, refused, options, timing, tuple(notes))
 
 
 def _pair_rows(scene, pairs):
@@ -367,7 +370,7 @@ def main(*, model, images=None, output, pairs=None, overwrite=False, normalised=
     t_read = time.perf_counter() - t0
     result = compute(scene, posed.paths if posed.paths is not None else images, pairs=pair_names,
                      progress=progress, cancelled=cancelled, **options)
-    notes = list(posed.notes)
+    notes = list(posed.notes) + list(result.notes)
     if posed.paths is not None:
         notes.append(f"sparse/ names each image by its path relative to {posed.image_root}")
     result = dataclasses.replace(result, notes=tuple(notes), timing_s={**result.timing_s, "read": t_read},
