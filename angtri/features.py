@@ -144,10 +144,7 @@ def detect(img, kind="sift", max_features=None, upsample=None) -> Features:
 
 
 FEATURE_MEMORY = 3 * 2**30   # bytes the detectors may take at once (`extract`'s threads or processes)
-
-
 FEATURE_PROCESSES_FROM = 8   # images to detect from which `extract` starts processes (else threads)
-
 
 # SIFT's input enlarged by at most this much here (`upsample_factor`
 # allows x2, as `pair` takes it): SIFT's cost grows with the enlarged area,

@@ -291,7 +291,7 @@ def main(*, model, features, output, images=None, pairs=None, method="l1", max_e
 
 
 def verified_hloc(scene, pairs, features, matches, *, method, max_error, min_parallax, epipolar_px,
-                   max_px=1.0, progress=None, cancelled=None):
+                  max_px=1.0, progress=None, cancelled=None):
     """hloc's matches of the image row pairs `pairs` checked against the
     known poses as angtri's matcher checks its own (`matching.match`): a
     match is kept where it triangulates within the discard rules (low
