@@ -23,6 +23,7 @@ import cv2
 
 from angtri import synthetic
 from angtri.io import colmap
+from angtri.io.nerfstudio import camera_to_world
 
 HERE = Path(sys.argv[2]) if len(sys.argv) > 2 else Path(__file__).resolve().parent
 
@@ -81,19 +82,14 @@ def sequences(n=4, kinds=tuple(synthetic.SEQUENCE_KINDS)):
 
 
 def transforms():
-    """multiview_fisheye/transforms.json from its model: c2w = [R^T diag(1, -1, -1) | -R^T t]."""
-    import numpy as np
+    """multiview_fisheye/transforms.json from its model (`io.nerfstudio.camera_to_world`)."""
     out = HERE / "multiview_fisheye"
     scene = colmap.read_model(out / "model", points=False)
     cam = scene.camera(0)
     fx, fy, cx, cy, k1, k2, k3, k4 = (float(p) for p in cam.params)
     frames = []
     for k, name in enumerate(scene.names):
-        R, t = scene.pose(k)
-        c2w = np.eye(4)
-        c2w[:3, :3] = R.T @ np.diag([1.0, -1.0, -1.0])
-        c2w[:3, 3] = -R.T @ t
-        frames.append({"file_path": f"images/{name}", "transform_matrix": c2w.tolist()})
+        frames.append({"file_path": f"images/{name}", "transform_matrix": camera_to_world(*scene.pose(k)).tolist()})
     d = {"camera_model": "OPENCV_FISHEYE", "w": cam.width, "h": cam.height, "fl_x": fx, "fl_y": fy,
          "cx": cx, "cy": cy, "k1": k1, "k2": k2, "k3": k3, "k4": k4, "frames": frames}
     (out / "transforms.json").write_text(json.dumps(d, indent=1) + "\n")
@@ -119,11 +115,8 @@ def formats():
     f, cx, cy = (float(p) for p in cam.params)
     frames = []
     for k, name in enumerate(scene.names):
-        R, t = scene.pose(k)
-        c2w = np.eye(4)
-        c2w[:3, :3] = R.T @ np.diag([1.0, -1.0, -1.0])
-        c2w[:3, 3] = -R.T @ t
-        frames.append({"file_path": f"./images/{name}", "sharpness": 100.0, "transform_matrix": c2w.tolist()})
+        frames.append({"file_path": f"./images/{name}", "sharpness": 100.0,
+                       "transform_matrix": camera_to_world(*scene.pose(k)).tolist()})
     d = {"camera_angle_x": 2 * float(np.arctan(cam.width / 2 / f)), "aabb_scale": 4, "frames": frames}
     (out / "transforms_ngp.json").write_text(json.dumps(d, indent=1) + "\n")
     print(f"{out}: {llff.POSES}, cameras_sphere.npz, transforms_ngp.json")

@@ -42,7 +42,20 @@ def pair_key(name0, name1):
     return "/".join((name0.replace("/", "-"), name1.replace("/", "-")))
 
 
-class _Store:
+class H5File:
+    """An open HDF5 `file`, closed by `close()` or on leaving a `with` block."""
+
+    def close(self):
+        self.file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class _Store(H5File):
     def __init__(self, path, settings):
         import h5py
         from .. import __version__
@@ -75,15 +88,6 @@ class _Store:
         import h5py
         self.file.close()
         self.file = h5py.File(self.path, "r")
-
-    def close(self):
-        self.file.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def flush(self):
         if self.file.mode != "r":

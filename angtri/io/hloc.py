@@ -25,7 +25,7 @@ import numpy as np
 
 from ..features import Features
 from .colmap import ModelError
-from .h5 import pair_key
+from .h5 import H5File, pair_key
 
 
 def _open(path, what):
@@ -45,21 +45,12 @@ def is_h5(value):
     return isinstance(value, (str, Path)) and Path(value).suffix.lower() in (".h5", ".hdf5")
 
 
-class HlocFeatures:
+class HlocFeatures(H5File):
     """hloc's features.h5 (read-only), as `io.h5.FeatureStore` answers."""
 
     def __init__(self, path):
         self.path = Path(path)
         self.file = _open(path, "features.h5")
-
-    def close(self):
-        self.file.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def __contains__(self, name):
         g = self.file.get(name)
@@ -145,7 +136,7 @@ def read_matches(file, path, name0, name1, n0, n1):
     return (ib, ia, scores) if rev else (ia, ib, scores)
 
 
-class HlocMatches:
+class HlocMatches(H5File):
     """hloc's matches.h5 (read-only)."""
 
     def __init__(self, path):
@@ -154,12 +145,3 @@ class HlocMatches:
 
     def get(self, name0, name1, n0, n1):
         return read_matches(self.file, self.path, name0, name1, n0, n1)
-
-    def close(self):
-        self.file.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

@@ -118,6 +118,15 @@ def _pose(m, where):
     return R, -R @ m[:3, 3]
 
 
+def camera_to_world(R, t):
+    """The OpenGL camera-to-world 4x4 matrix (transforms.json's
+    transform_matrix) of the cam_from_world pose (R, t): `_pose`'s inverse."""
+    m = np.eye(4)
+    m[:3, :3] = R.T @ _GL_TO_CV
+    m[:3, 3] = -R.T @ t
+    return m
+
+
 def image_size(path):
     """(width, height) of the image file at `path`: from a PNG's or JPEG's
     header where it is one (their documented layouts), else decoded by

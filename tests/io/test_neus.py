@@ -33,17 +33,11 @@ def test_world_mats_project_as_pycolmap_does():
 
 
 def test_reads_the_colmap_poses_and_camera():
+    from tests.io.test_posed import _same_as_model
     scene, files, notes, norm = neus.read_neus(FX)
-    rec = pycolmap.Reconstruction(str(FX / "model"))
-    by_name = {im.name: im for im in rec.images.values()}
-    assert notes == [] and scene.names == sorted(by_name) == [f.name for f in files]
-    for k, name in enumerate(scene.names):
-        R, t = scene.pose(k)
-        M = by_name[name].cam_from_world().matrix()
-        assert np.abs(R - M[:, :3]).max() < 1e-12 and np.abs(t - M[:, 3]).max() < 1e-12
-        f, cx, cy = rec.cameras[by_name[name].camera_id].params
-        cam = scene.camera(k)
-        assert cam.model_name == "PINHOLE" and np.allclose(cam.params, [f, f, cx, cy], rtol=1e-12)
+    assert notes == [] and scene.names == sorted(scene.names) == [f.name for f in files]
+    _same_as_model(scene)   # poses within 1e-12, f, f, cx, cy within 1e-12 relative
+    assert all(scene.camera(k).model_name == "PINHOLE" for k in range(scene.num_images))
     # the normalisation: world = S @ normalised
     S = np.diag([1.8, 1.8, 1.8, 1.0])
     S[:3, 3] = (0.05, -0.1, 0.1)
